@@ -1,0 +1,1 @@
+"""Benchmarks: dataset loaders, metrics, protocols, runners and reports."""

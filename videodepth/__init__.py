@@ -1,0 +1,1 @@
+"""Consistent video depth, fusion into point clouds and meshes, and exports."""

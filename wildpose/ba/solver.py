@@ -1,0 +1,255 @@
+"""Differentiable dense bundle adjustment over keyframe poses and 1/8-res disparities.
+
+Energy (DROID-SLAM / WildPose, paper eq. 2 and 4), for edges e = (i, j) and pixels p:
+
+    sum_e,p  rho(|| target_e(p) - coords_e(p) ||^2_{W_e(p)})  +  alpha * sum_k,p m_k(p) (d_k(p) - prior_k(p))^2
+
+with ``coords = proj(G_j G_i^-1 proj^-1(p, d_i(p)))`` and ``W = scale * weight`` (the
+confidence times the motion mask). Each Gauss-Newton step linearises the residuals
+(left perturbations of the world-to-camera poses), eliminates the disparities by the
+Schur complement (their Hessian is diagonal, damped per pixel by eta), solves the reduced
+camera system (dense Cholesky, or scipy.sparse for large global problems), and
+back-substitutes the disparities. All of it is batched tensor algebra, so gradients flow
+from the returned poses and disparities back to targets, weights, damping and the prior.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..errors import InputError
+from ..geometry.lie import se3_exp, se3_mul
+from ..geometry.projective import projective_transform
+from .linear import damp, scatter_blocks_dense, scatter_vectors, solve_dense, solve_sparse
+from .robust import robust_weights
+
+__all__ = ["BAConfig", "bundle_adjust"]
+
+
+@dataclass
+class BAConfig:
+    """Settings of :func:`bundle_adjust`. Defaults are DROID-SLAM's frontend values."""
+
+    iterations: int = 2
+    """Gauss-Newton steps per call."""
+    lm: float = 1e-4
+    """Relative Levenberg-Marquardt damping of the reduced camera system (backend: 1e-5)."""
+    ep: float = 0.1
+    """Absolute damping of the reduced camera system (backend: 1e-2)."""
+    weight_scale: float = 1e-3
+    """Factor on the edge weights (DROID's 0.001), which sets their balance against eta,
+    ep and the prior."""
+    prior_weight: float = 0.05
+    """alpha of the disparity-prior term (metric depth prior: 0.05)."""
+    min_disp: float = 1e-3
+    """Disparities are clamped to at least this after every step."""
+    min_depth: float = 0.2
+    """Validity threshold of the projection (see projective_transform)."""
+    robust: str = "none"
+    """Robust kernel applied by IRLS: "none", "huber" or "cauchy"."""
+    robust_scale: float = 1.0
+    """Kernel scale in pixels of the residual norm."""
+    solver: str = "auto"
+    """"dense", "sparse", or "auto" (sparse for more than ``sparse_min_poses`` free poses
+    when no gradient is needed)."""
+    sparse_min_poses: int = 64
+
+
+def _check(name: str, t: Tensor, shape: tuple, ref: Tensor, finite: bool = True) -> None:
+    if not isinstance(t, Tensor):
+        raise InputError(f"bundle_adjust: `{name}` must be a torch.Tensor, got {type(t).__name__}")
+    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+        raise InputError(f"bundle_adjust: `{name}` has shape {list(t.shape)}, expected {want}")
+    if t.device != ref.device:
+        raise InputError(f"bundle_adjust: `{name}` is on {t.device}, `poses` on {ref.device}")
+    if t.is_floating_point() and t.dtype != ref.dtype:
+        raise InputError(f"bundle_adjust: `{name}` is {t.dtype}, `poses` is {ref.dtype}")
+    if finite and t.is_floating_point() and not torch.isfinite(t).all():
+        raise InputError(f"bundle_adjust: `{name}` contains NaN or inf")
+
+
+def _validate(poses, disps, intrinsics, targets, weights, eta, ii, jj, prior, prior_mask):
+    if not isinstance(poses, Tensor) or poses.dim() != 2 or poses.shape[1] != 7:
+        raise InputError(f"bundle_adjust: `poses` must be [N, 7] SE3, got "
+                         f"{list(poses.shape) if isinstance(poses, Tensor) else type(poses)}")
+    if not poses.is_floating_point():
+        raise InputError("bundle_adjust: `poses` must be floating point")
+    n = poses.shape[0]
+    _check("poses", poses, (n, 7), poses)
+    _check("disps", disps, (n, None, None), poses)
+    h, w = disps.shape[1:]
+    _check("intrinsics", intrinsics, (4,) if intrinsics.dim() == 1 else (n, 4), poses)
+    e = ii.shape[0] if isinstance(ii, Tensor) and ii.dim() == 1 else None
+    if e is None:
+        raise InputError("bundle_adjust: `ii` must be a 1-D tensor of keyframe indices")
+    for name, idx in (("ii", ii), ("jj", jj)):
+        _check(name, idx, (e,), poses)
+        if idx.dtype not in (torch.int64, torch.int32):
+            raise InputError(f"bundle_adjust: `{name}` must be an integer tensor, got {idx.dtype}")
+        if e and (int(idx.min()) < 0 or int(idx.max()) >= n):
+            raise InputError(f"bundle_adjust: `{name}` indexes outside 0..{n - 1}")
+    _check("targets", targets, (e, h, w, 2), poses)
+    _check("weights", weights, (e, h, w, 2), poses)
+    _check("eta", eta, (n, h, w), poses)
+    if prior is not None:
+        _check("prior", prior, (n, h, w), poses)
+        if prior_mask is not None:
+            _check("prior_mask", prior_mask, (n, h, w), poses)
+
+
+def bundle_adjust(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
+                  weights: Tensor, eta: Tensor, ii: Tensor, jj: Tensor, *, t0: int = 1,
+                  prior: Tensor | None = None, prior_mask: Tensor | None = None,
+                  motion_only: bool = False, config: BAConfig | None = None
+                  ) -> tuple[Tensor, Tensor]:
+    """Run ``config.iterations`` damped Gauss-Newton steps of dense BA.
+
+    Args:
+        poses: [N, 7] world-to-camera SE3 of the keyframes.
+        disps: [N, h, w] disparity maps (1/8 resolution).
+        intrinsics: [4] or [N, 4] at the resolution of ``disps``.
+        targets: [E, h, w, 2] target pixel coordinates in frame jj[e] of each pixel of ii[e].
+        weights: [E, h, w, 2] non-negative confidence (already multiplied by motion masks).
+        eta: [N, h, w] per-pixel damping of the disparities.
+        ii, jj: [E] source / target keyframe of each edge.
+        t0: poses with index < t0 are held fixed (the gauge).
+        prior: optional [N, h, w] prior disparity (1 / metric depth); enters with
+            ``config.prior_weight`` where ``prior_mask`` (bool or [0, 1] weight; default:
+            prior > 0) holds. Pass None to switch the term off (final global BA).
+        motion_only: optimise the poses alone, disparities fixed.
+        config: :class:`BAConfig`.
+
+    Returns:
+        (poses [N, 7], disps [N, h, w]) after the update; inputs are not modified.
+    """
+    cfg = config or BAConfig()
+    _validate(poses, disps, intrinsics, targets, weights, eta, ii, jj, prior, prior_mask)
+    ii, jj = ii.long(), jj.long()
+    if prior is not None and prior_mask is None:
+        prior_mask = prior > 0
+    for _ in range(cfg.iterations):
+        poses, disps = _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii,
+                                          jj, t0, prior, prior_mask, motion_only, cfg)
+    return poses, disps
+
+
+def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, prior,
+                       prior_mask, motion_only, cfg: BAConfig):
+    n, h, w = disps.shape
+    hw = h * w
+    dev = poses.device
+
+    # Free pose variables: poses at or after t0 that some edge touches.
+    touched = torch.zeros(n, dtype=torch.bool, device=dev)
+    touched[ii] = True
+    touched[jj] = True
+    touched[:t0] = False
+    pose_ids = torch.nonzero(touched).flatten()
+    num_p = pose_ids.numel()
+    pvar = torch.full((n,), -1, dtype=torch.long, device=dev)
+    pvar[pose_ids] = torch.arange(num_p, device=dev)
+
+    proj = projective_transform(poses, disps, intrinsics, ii, jj, jacobians=True,
+                                min_depth=cfg.min_depth)
+    r = (targets - proj.coords).reshape(-1, hw, 2)
+    wt = weights * proj.valid[..., None] * cfg.weight_scale
+    wt = (wt * robust_weights(r.reshape(wt.shape), cfg.robust, cfg.robust_scale)).reshape(-1, hw, 2)
+    Ji = proj.Ji.reshape(-1, hw, 2, 6)
+    Jj = proj.Jj.reshape(-1, hw, 2, 6)
+    Jd = proj.Jd.reshape(-1, hw, 2)
+
+    # Pose-pose blocks per edge, [E, 12, 12], and the pose gradient per edge, [E, 12].
+    J = torch.cat([Ji, Jj], dim=-1).reshape(-1, hw * 2, 12)
+    Jw = J * wt.reshape(-1, hw * 2, 1)
+    He = Jw.transpose(1, 2) @ J
+    ve = (Jw * r.reshape(-1, hw * 2, 1)).sum(1)
+
+    pi, pj = pvar[ii], pvar[jj]
+    keep = [(pi, pi, He[:, :6, :6]), (pi, pj, He[:, :6, 6:]), (pj, pi, He[:, 6:, :6]),
+            (pj, pj, He[:, 6:, 6:])]
+    rows = torch.cat([k[0] for k in keep])
+    cols = torch.cat([k[1] for k in keep])
+    blocks = torch.cat([k[2] for k in keep])
+    vidx = torch.cat([pi, pj])
+    vvec = torch.cat([ve[:, :6], ve[:, 6:]])
+
+    if not motion_only:
+        # Disparity variables: frames that are the source of an edge.
+        dframes, dvar = torch.unique(ii, return_inverse=True)
+        num_d = dframes.numel()
+        wJd = wt * Jd
+        C = torch.zeros(num_d, hw, dtype=disps.dtype, device=dev).index_add(
+            0, dvar, (wJd * Jd).sum(-1))
+        g = torch.zeros(num_d, hw, dtype=disps.dtype, device=dev).index_add(
+            0, dvar, (wJd * r).sum(-1))
+        C = C + eta[dframes].reshape(num_d, hw)
+        if prior is not None:
+            a = cfg.prior_weight * prior_mask[dframes].reshape(num_d, hw).to(disps.dtype)
+            C = C + a
+            g = g + a * (prior[dframes] - disps[dframes]).reshape(num_d, hw)
+        Q = 1.0 / C
+
+        # Pose-disparity coupling, grouped per disparity frame: slot 0 is the frame's own
+        # pose (summed over its out-edges), slot 1 + s the target pose of its s-th edge.
+        Bi = (Ji * wJd[..., None]).sum(2)  # [E, hw, 6]
+        Bj = (Jj * wJd[..., None]).sum(2)
+        order = torch.argsort(dvar, stable=True)
+        counts = torch.bincount(dvar, minlength=num_d)
+        starts = torch.cumsum(counts, 0) - counts
+        slot = torch.empty_like(dvar)
+        slot[order] = torch.arange(dvar.numel(), device=dev) - starts[dvar[order]]
+        L = int(counts.max()) + 1
+        B = torch.zeros(num_d * L, hw, 6, dtype=disps.dtype, device=dev)
+        B = B.index_add(0, dvar * L, Bi).index_add(0, dvar * L + 1 + slot, Bj)
+        bpose = torch.full((num_d * L,), -1, dtype=torch.long, device=dev)
+        bpose[dvar * L] = pvar[ii]
+        bpose[dvar * L + 1 + slot] = pvar[jj]
+        B = B * (bpose >= 0)[:, None, None]
+        B = B.reshape(num_d, L, hw, 6)
+
+        # Schur complement: subtract B Q B^T per disparity frame, all slot pairs at once.
+        Bf = B.permute(0, 2, 1, 3).reshape(num_d, hw, L * 6)
+        S = (Bf * Q[..., None]).transpose(1, 2) @ Bf  # [D, 6L, 6L]
+        S = S.reshape(num_d, L, 6, L, 6).permute(0, 1, 3, 2, 4).reshape(-1, 6, 6)
+        bp = bpose.reshape(num_d, L)
+        srows = bp[:, :, None].expand(-1, L, L).reshape(-1)
+        scols = bp[:, None, :].expand(-1, L, L).reshape(-1)
+        BQg = torch.einsum("dlpc,dp->dlc", B, Q * g).reshape(-1, 6)
+        rows = torch.cat([rows, srows])
+        cols = torch.cat([cols, scols])
+        blocks = torch.cat([blocks, -S])
+        vidx = torch.cat([vidx, bpose])
+        vvec = torch.cat([vvec, -BQg])
+
+    ok = (rows >= 0) & (cols >= 0)
+    rows, cols, blocks = rows[ok], cols[ok], blocks[ok]
+    okv = vidx >= 0
+    b = scatter_vectors(num_p, vidx[okv], vvec[okv])
+
+    use_sparse = cfg.solver == "sparse" or (
+        cfg.solver == "auto" and num_p > cfg.sparse_min_poses and not blocks.requires_grad)
+    if num_p == 0:
+        dx = b.new_zeros(0)
+    elif use_sparse:
+        dx = solve_sparse(num_p, rows, cols, blocks, b, cfg.lm, cfg.ep)
+    else:
+        H = scatter_blocks_dense(num_p, rows, cols, blocks)
+        dx = solve_dense(damp(H, cfg.lm, cfg.ep), b)
+    dx = dx.reshape(num_p, 6)
+
+    new_poses = poses
+    if num_p:
+        updated = se3_mul(se3_exp(dx), poses[pose_ids])
+        new_poses = poses.index_copy(0, pose_ids, updated)
+    if motion_only:
+        return new_poses, disps
+
+    # Back-substitution: dz = Q (g - B^T dx) per disparity frame.
+    dxp = torch.cat([dx, dx.new_zeros(1, 6)])[bp]  # padding / fixed poses -> zero update
+    dz = Q * (g - torch.einsum("dlpc,dlc->dp", B, dxp))
+    new_d = (disps[dframes] + dz.reshape(num_d, h, w)).clamp(min=cfg.min_disp)
+    return new_poses, disps.index_copy(0, dframes, new_d)

@@ -1,0 +1,123 @@
+"""Pinhole projection with inverse depth, and the flow that camera motion induces.
+
+Conventions: OpenCV camera axes, pixel centres at integer coordinates, intrinsics
+``[4] = (fx, fy, cx, cy)`` (or one row per frame, ``[N, 4]``), keyframe poses
+``[N, 7]`` world-to-camera SE3 (see :mod:`wildpose.geometry.lie`), disparity = inverse depth.
+
+A pixel p = (u, v) with disparity d is the homogeneous point
+``X = ((u - cx) / fx, (v - cy) / fy, 1, d)``, i.e. the 3-D point ``X[:3] / d``. Transforming
+it by ``G = (R, t)`` gives ``(R X[:3] + t d, d)``; the projection only needs the ratio of the
+first three coordinates, so points at infinity (d = 0) are handled without division by d.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from .lie import quat_to_matrix, se3_adjoint, se3_inv, se3_mul
+
+__all__ = ["pixel_grid", "backproject", "project", "Projection", "projective_transform",
+           "induced_flow"]
+
+
+def pixel_grid(h: int, w: int, dtype=torch.float32, device=None) -> Tensor:
+    """Pixel coordinates [h, w, 2] = (u, v), u along columns."""
+    v, u = torch.meshgrid(torch.arange(h, dtype=dtype, device=device),
+                          torch.arange(w, dtype=dtype, device=device), indexing="ij")
+    return torch.stack([u, v], dim=-1)
+
+
+def _split_intrinsics(intrinsics: Tensor):
+    # [..., 4] -> four tensors shaped [..., 1, 1] to broadcast over an image.
+    return [c[..., None, None] for c in intrinsics.unbind(-1)]
+
+
+def backproject(disps: Tensor, intrinsics: Tensor) -> Tensor:
+    """Homogeneous points [..., h, w, 4] = (x, y, 1, d) from disparity maps [..., h, w]."""
+    h, w = disps.shape[-2:]
+    fx, fy, cx, cy = _split_intrinsics(intrinsics)
+    grid = pixel_grid(h, w, disps.dtype, disps.device)
+    x = (grid[..., 0] - cx) / fx
+    y = (grid[..., 1] - cy) / fy
+    x, y, _ = torch.broadcast_tensors(x, y, disps)
+    return torch.stack([x, y, torch.ones_like(disps), disps], dim=-1)
+
+
+def project(points: Tensor, intrinsics: Tensor, eps: float = 1e-6) -> Tensor:
+    """Pixel coordinates [..., h, w, 2] of points [..., h, w, 3 or 4] (only X, Y, Z are used)."""
+    fx, fy, cx, cy = _split_intrinsics(intrinsics)
+    z = points[..., 2]
+    z = torch.where(z.abs() < eps, torch.full_like(z, eps), z)
+    return torch.stack([fx * points[..., 0] / z + cx, fy * points[..., 1] / z + cy], dim=-1)
+
+
+class Projection(NamedTuple):
+    """Result of :func:`projective_transform` for E edges on h x w maps.
+
+    coords: [E, h, w, 2] pixel coordinates in frame j of the pixels of frame i.
+    valid:  [E, h, w] bool, the point lies in front of camera j (see ``min_depth``).
+    Ji, Jj: [E, h, w, 2, 6] d coords / d xi for left perturbations of the poses of i and j.
+    Jd:     [E, h, w, 2] d coords / d disparity of the pixel in frame i.
+    """
+
+    coords: Tensor
+    valid: Tensor
+    Ji: Tensor | None = None
+    Jj: Tensor | None = None
+    Jd: Tensor | None = None
+
+
+def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
+                         jj: Tensor, jacobians: bool = False,
+                         min_depth: float = 0.2) -> Projection:
+    """Map every pixel of keyframe ii[e] into keyframe jj[e].
+
+    Args:
+        poses: [N, 7] world-to-camera SE3.
+        disps: [N, h, w] disparity maps.
+        intrinsics: [4] or [N, 4] at the resolution of ``disps``.
+        ii, jj: [E] long, source and target keyframe of each edge.
+        jacobians: also return the analytic Jacobians.
+        min_depth: a point is valid when its depth in j, relative to its depth in i (the
+            third homogeneous coordinate, scale free), exceeds this; DROID-SLAM's test.
+
+    Returns:
+        :class:`Projection`.
+    """
+    Gij = se3_mul(poses[jj], se3_inv(poses[ii]))  # [E, 7]
+    K = intrinsics if intrinsics.dim() == 1 else intrinsics[ii]
+    X = backproject(disps[ii], K)  # [E, h, w, 4]
+    R = quat_to_matrix(Gij[:, 3:7])[:, None, None]  # [E, 1, 1, 3, 3]
+    t = Gij[:, None, None, :3]  # [E, 1, 1, 3]
+    Xj = (R @ X[..., :3, None])[..., 0] + t * X[..., 3:4]
+    Kj = intrinsics if intrinsics.dim() == 1 else intrinsics[jj]
+    coords = project(Xj, Kj)
+    valid = Xj[..., 2] > min_depth
+    if not jacobians:
+        return Projection(coords, valid)
+
+    fx, fy, _, _ = _split_intrinsics(Kj)
+    z = Xj[..., 2]
+    z = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
+    x, y, dz = Xj[..., 0] / z, Xj[..., 1] / z, X[..., 3] / z
+    o = torch.zeros_like(x)
+    # d coords / d xi_j for X_j <- exp(xi_j) X_j, xi = (rho, phi).
+    Ju = torch.stack([fx * dz, o, -fx * x * dz, -fx * x * y, fx * (1 + x * x), -fx * y], -1)
+    Jv = torch.stack([o, fy * dz, -fy * y * dz, -fy * (1 + y * y), fy * x * y, fy * x], -1)
+    Jj = torch.stack([Ju, Jv], dim=-2)  # [E, h, w, 2, 6]
+    # G_i <- exp(xi_i) G_i moves X_j by exp(-Ad(Gij) xi_i).
+    Ji = -Jj @ se3_adjoint(Gij)[:, None, None]
+    tx, ty, tz = t[..., 0], t[..., 1], t[..., 2]
+    Jd = torch.stack([fx * (tx - x * tz) / z, fy * (ty - y * tz) / z], dim=-1)
+    return Projection(coords, valid, Ji, Jj, Jd)
+
+
+def induced_flow(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
+                 jj: Tensor) -> tuple[Tensor, Tensor]:
+    """Geometry-induced flow [E, h, w, 2] from ii to jj and its validity [E, h, w]."""
+    proj = projective_transform(poses, disps, intrinsics, ii, jj)
+    h, w = disps.shape[-2:]
+    return proj.coords - pixel_grid(h, w, disps.dtype, disps.device), proj.valid
