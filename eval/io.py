@@ -27,6 +27,7 @@ __all__ = [
     "c2w_to_tum",
     "nearest_rotation",
     "read_matrix_rows",
+    "read_numeric_rows",
     "read_prediction",
     "read_tum",
     "tum_to_c2w",
@@ -89,7 +90,7 @@ def c2w_to_tum(c2w: np.ndarray) -> np.ndarray:
     return np.concatenate([c2w[:, :3, 3], q], axis=1)
 
 
-def _read_numeric_rows(path: Path, ncols: int | tuple[int, ...]) -> np.ndarray:
+def read_numeric_rows(path: Path, ncols: int | tuple[int, ...]) -> np.ndarray:
     """Whitespace/comma separated numbers, ``#`` comments and blank lines skipped."""
     path = Path(path)
     if not path.is_file():
@@ -118,7 +119,7 @@ def read_matrix_rows(path: Path, rows_per_pose: int) -> np.ndarray:
 
     Returns ``[N, 4, 4]`` float64; non-finite entries (ScanNet's ``-inf``) give NaN poses.
     """
-    data = _read_numeric_rows(path, 4 * rows_per_pose)
+    data = read_numeric_rows(path, 4 * rows_per_pose)
     out = np.tile(np.eye(4), (len(data), 1, 1))
     out[:, :rows_per_pose, :] = data.reshape(-1, rows_per_pose, 4)
     out[~np.isfinite(out).all(axis=(1, 2))] = np.nan
@@ -131,7 +132,7 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     Returns:
         timestamps ``[N]`` float64 seconds, c2w ``[N, 4, 4]`` float64.
     """
-    data = _read_numeric_rows(path, 8)
+    data = read_numeric_rows(path, 8)
     t = data[:, 0]
     if np.any(np.diff(t) <= 0):
         bad = int(np.argmax(np.diff(t) <= 0))
@@ -164,7 +165,7 @@ class Prediction:
         timestamps: ``[N]`` float64 seconds.
         frame_indices: ``[N]`` int, index of each pose in the frame list given to the pipeline
             (None when only ``trajectory.tum`` exists).
-        keyframe_indices: ``[K]`` int frame indices of the keyframes, or None.
+        keyframe_indices: ``[K]`` int positions (in ``0..N-1``) of the keyframe poses, or None.
         depth: ``[M, H, W]`` float32 metres, or None when ``depth.npz`` is absent.
         depth_frame_indices: ``[M]`` int frame indices of the depth maps, or None.
     """

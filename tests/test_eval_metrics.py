@@ -1,0 +1,196 @@
+"""Trajectory, depth and mask metrics: hand-computed cases and evo on real trajectories."""
+
+import numpy as np
+import pytest
+from eval_fixtures import smooth_trajectory
+from scipy.spatial.transform import Rotation
+
+from eval.io import nearest_rotation, read_matrix_rows, read_tum, write_tum
+from eval.metrics import (DepthEvalConfig, associate, ate, ate_scale_normalised, depth_metrics, mask_scores,
+                          rpe, umeyama)
+from wildpose.errors import InputError
+
+
+def _sim3(rng, s):
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    t[:3, 3] = rng.normal(size=3) * 5
+    return t, s
+
+
+def _perturb(gt, rng, scale, noise):
+    """GT mapped by a random Sim(3) (the prediction's frame), plus position noise."""
+    t, s = _sim3(rng, scale)
+    out = gt.copy()
+    out[:, :3, :3] = t[:3, :3] @ gt[:, :3, :3]
+    out[:, :3, 3] = s * gt[:, :3, 3] @ t[:3, :3].T + t[:3, 3] + noise * rng.standard_normal((len(gt), 3))
+    return out
+
+
+def test_umeyama_recovers_a_similarity_exactly():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(50, 3))
+    r = Rotation.from_rotvec([0.3, -1.0, 2.0]).as_matrix()
+    y = 0.37 * x @ r.T + [1, 2, 3]
+    r_est, t_est, s_est = umeyama(x, y)
+    np.testing.assert_allclose(r_est, r, atol=1e-12)
+    np.testing.assert_allclose(t_est, [1, 2, 3], atol=1e-12)
+    assert abs(s_est - 0.37) < 1e-12
+    # A reflection in the data must not produce a reflection.
+    assert np.linalg.det(umeyama(x, x * [1, 1, -1])[0]) > 0
+
+
+def test_ate_hand_computed_without_alignment():
+    gt = np.tile(np.eye(4), (4, 1, 1))
+    gt[:, 0, 3] = [0, 1, 2, 3]
+    pred = gt.copy()
+    pred[:, 1, 3] = [0.0, 0.3, 0.0, 0.4]
+    res = ate(pred, gt, "none")
+    assert res.rmse == pytest.approx(np.sqrt((0.09 + 0.16) / 4))
+    assert res.max == pytest.approx(0.4) and res.median == pytest.approx(0.15)
+    # SE(3) removes a constant offset; Sim(3) also removes a scale.
+    shifted = gt.copy()
+    shifted[:, :3, 3] += [5, -1, 2]
+    assert ate(shifted, gt, "se3").rmse < 1e-12
+    scaled = gt.copy()
+    scaled[:, :3, 3] *= 3
+    assert ate(scaled, gt, "se3").rmse > 0.5 and ate(scaled, gt, "sim3").rmse < 1e-12
+
+
+def test_scale_normalised_ate():
+    rng = np.random.default_rng(1)
+    gt = smooth_trajectory(30)
+    gt[:, :3, 3] *= 7.0
+    pred = _perturb(gt, rng, 0.2, 0.0)
+    res = ate_scale_normalised(pred, gt)
+    assert res.rmse < 1e-9
+    assert res.gt_scale == pytest.approx(np.linalg.norm(gt[-1, :3, 3] - gt[0, :3, 3]))
+    noisy = _perturb(gt, rng, 0.2, 0.05)
+    # Normalising the GT divides the metric-scale ATE by the first-to-last distance.
+    assert ate_scale_normalised(noisy, gt).rmse == pytest.approx(ate(noisy, gt).rmse / res.gt_scale, rel=1e-9)
+
+
+def test_degenerate_and_mismatched_inputs_give_clear_errors():
+    static = np.tile(np.eye(4), (10, 1, 1))
+    moving = smooth_trajectory(10)
+    with pytest.raises(InputError, match="ground-truth trajectory is degenerate"):
+        ate(moving, static)
+    with pytest.raises(InputError, match="predicted trajectory is degenerate"):
+        ate(static, moving, "se3")
+    assert ate(static, moving, "none").rmse > 0  # no alignment needs no spread
+    with pytest.raises(InputError, match=r"same N.*\(10, 4, 4\) and \(9, 4, 4\)"):
+        ate(moving, moving[:9])
+    with pytest.raises(InputError, match="at least 2"):
+        ate(moving[:1], moving[:1])
+    with pytest.raises(InputError, match="starts and ends at the same camera centre"):
+        loop = np.concatenate([moving, moving[:1]])
+        ate_scale_normalised(loop, loop)
+
+
+def test_associate_nearest_within_gap():
+    iq, ir = associate([0.0, 0.1, 0.2, 0.5], [0.205, 0.09, -0.001, 0.33], 0.02)
+    np.testing.assert_array_equal(iq, [0, 1, 2])
+    np.testing.assert_array_equal(ir, [2, 1, 0])
+    assert associate([1.0], [], 0.1)[0].size == 0
+    np.testing.assert_array_equal(associate([3.0], [3.001], 0.01)[1], [0])
+
+
+def test_tum_roundtrip(tmp_path):
+    c2w = smooth_trajectory(7)
+    t = 100 + np.arange(7) * 0.1
+    write_tum(tmp_path / "t.tum", t, c2w)
+    t2, c2 = read_tum(tmp_path / "t.tum")
+    np.testing.assert_allclose(t2, t)
+    np.testing.assert_allclose(c2, c2w, atol=1e-8)
+    (tmp_path / "bad.tum").write_text("1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n")
+    with pytest.raises(InputError, match="bad.tum: timestamps must increase"):
+        read_tum(tmp_path / "bad.tum")
+
+
+@pytest.mark.parametrize("name,rows", [("hololens-000", 4), ("kitti-06-first51", 3)])
+def test_ate_and_rpe_agree_with_evo_on_real_trajectories(shared_data, name, rows):
+    evo_traj = pytest.importorskip("evo.core.trajectory")
+    from evo.core import metrics as evo_metrics
+    from evo.core.metrics import PoseRelation, Unit
+
+    gt = read_matrix_rows(shared_data / name / "poses.txt", rows)
+    # The files keep 6-7 digits, so their rotations are orthonormal only to ~1e-6; evo's RPE
+    # insists on exact SO(3).
+    gt[:, :3, :3] = nearest_rotation(gt[:, :3, :3])
+    rng = np.random.default_rng(42)
+    pred = _perturb(gt, rng, 0.31, 0.05 * np.ptp(gt[:, :3, 3], axis=0).max() / 30)
+    stamps = np.arange(len(gt)) * 0.1
+    for alignment in ("sim3", "se3", "none"):
+        ref = evo_traj.PoseTrajectory3D(poses_se3=list(gt), timestamps=stamps)
+        est = evo_traj.PoseTrajectory3D(poses_se3=list(pred), timestamps=stamps)
+        if alignment != "none":
+            est.align(ref, correct_scale=alignment == "sim3")
+        ape = evo_metrics.APE(PoseRelation.translation_part)
+        ape.process_data((ref, est))
+        ours = ate(pred, gt, alignment)
+        assert abs(ours.rmse - ape.get_statistic(evo_metrics.StatisticsType.rmse)) < 1e-6
+        np.testing.assert_allclose(ours.errors, ape.error, atol=1e-6)
+    # RPE over consecutive poses after Sim(3) alignment (translation and angle parts).
+    ref = evo_traj.PoseTrajectory3D(poses_se3=list(gt), timestamps=stamps)
+    est = evo_traj.PoseTrajectory3D(poses_se3=list(pred), timestamps=stamps)
+    est.align(ref, correct_scale=True)
+    ours = rpe(pred, gt, delta=1)
+    for relation, value in ((PoseRelation.translation_part, ours.trans_rmse),
+                            (PoseRelation.rotation_angle_deg, ours.rot_rmse_deg)):
+        m = evo_metrics.RPE(relation, delta=1, delta_unit=Unit.frames, all_pairs=False)
+        m.process_data((ref, est))
+        assert abs(value - m.get_statistic(evo_metrics.StatisticsType.rmse)) < 1e-6
+
+
+def test_depth_metrics_hand_computed():
+    gt = np.array([[1.0, 2.0], [4.0, 0.0]])  # 0 = missing
+    pred = np.array([[1.1, 2.0], [2.0, 7.0]])
+    m = depth_metrics(pred, gt, DepthEvalConfig(alignment="none"))
+    assert m.n_valid == 3
+    assert m.abs_rel == pytest.approx((0.1 / 1 + 0 + 2 / 4) / 3)
+    assert m.sq_rel == pytest.approx((0.01 / 1 + 0 + 4 / 4) / 3)
+    assert m.rmse == pytest.approx(np.sqrt((0.01 + 0 + 4) / 3))
+    assert m.log_rmse == pytest.approx(np.sqrt((np.log(1.1) ** 2 + np.log(2) ** 2) / 3))
+    # ratios 1.1, 1, 2: the last fails even 1.25^3 = 1.953
+    assert m.delta1 == pytest.approx(2 / 3) and m.delta2 == pytest.approx(2 / 3) and m.delta3 == pytest.approx(2 / 3)
+    # Valid range excludes ground truth >= max_depth; cap clips predictions.
+    m2 = depth_metrics(pred, gt, DepthEvalConfig(alignment="none", max_depth=3.0))
+    assert m2.n_valid == 2 and m2.abs_rel == pytest.approx(0.05)
+    m3 = depth_metrics(np.full((2, 2), 9.0), gt, DepthEvalConfig(alignment="none", cap=4.0))
+    assert m3.abs_rel == pytest.approx((3 + 1 + 0) / 3)
+
+
+def test_depth_alignment_modes_recover_their_model():
+    rng = np.random.default_rng(3)
+    gt = rng.uniform(0.5, 8.0, size=(3, 20, 30))
+    gt[0, :2] = 0.0
+    cases = {"median_scale_shift": 0.4 * gt - 0.1, "scale": 2.5 * gt, "none": gt,
+             "lstsq_disparity": 1.0 / (0.7 / np.where(gt > 0, gt, 1.0) + 0.05)}
+    for mode, pred in cases.items():
+        m = depth_metrics(pred, gt, DepthEvalConfig(alignment=mode))
+        assert m.abs_rel < 1e-9 and m.delta1 == 1.0, mode
+    # An affine error in depth is not fixed by a scale alone.
+    assert depth_metrics(0.4 * gt - 0.1, gt, DepthEvalConfig(alignment="scale")).abs_rel > 0.02
+    m = depth_metrics(cases["lstsq_disparity"], gt, DepthEvalConfig(alignment="lstsq_disparity"))
+    assert m.scale == pytest.approx(1 / 0.7) and m.shift == pytest.approx(-0.05 / 0.7)
+    with pytest.raises(InputError, match="differ in shape"):
+        depth_metrics(gt[:, :10], gt)
+    with pytest.raises(InputError, match="no pixel"):
+        depth_metrics(np.zeros_like(gt), gt)
+    with pytest.raises(InputError, match="unknown depth alignment"):
+        DepthEvalConfig(alignment="median")
+
+
+def test_mask_scores_hand_computed():
+    gt = np.zeros((2, 4, 4), bool)
+    pred = np.zeros((2, 4, 4), bool)
+    gt[0, :2, :2] = True   # 4 moving pixels
+    pred[0, :2, :1] = True  # 2 correct
+    pred[0, 3, 3] = True    # 1 false positive
+    s = mask_scores(pred, gt)  # frame 1: both empty
+    assert s.iou == pytest.approx(2 / 5)
+    assert s.precision == pytest.approx(2 / 3) and s.recall == pytest.approx(0.5)
+    assert s.f_score == pytest.approx(2 * (2 / 3) * 0.5 / (2 / 3 + 0.5))
+    assert s.mean_iou == pytest.approx((0.4 + 1.0) / 2)
+    with pytest.raises(InputError, match="differ in shape"):
+        mask_scores(pred[:, :2], gt)

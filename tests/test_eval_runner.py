@@ -1,0 +1,169 @@
+"""Runners, reports and wp-eval: --pred folders, an injected pipeline, and bad input."""
+
+import csv
+
+import cv2
+import numpy as np
+import pytest
+from eval_fixtures import write_tum_sequence
+
+from eval import datasets
+from eval.cli import main
+from eval.io import write_tum
+from eval.metrics import ate
+from eval.protocols import load_protocol
+from eval.runner import run_depth_benchmark, run_pose_benchmark
+from wildpose.errors import InputError, MissingInputError, OutputExistsError
+
+
+def _noisy(gt, rng, sigma, scale=0.5):
+    out = gt.copy()
+    out[:, :3, 3] = scale * gt[:, :3, 3] + [3.0, -1.0, 0.5] + sigma * rng.standard_normal((len(gt), 3))
+    return out
+
+
+def _write_pred(folder, c2w, timestamps, keyframes=None, depth=None):
+    folder.mkdir(parents=True)
+    n = len(c2w)
+    np.savez(folder / "poses.npz", c2w=c2w, frame_indices=np.arange(n), timestamps=timestamps,
+             keyframe_indices=np.arange(0, n, 5) if keyframes is None else keyframes,
+             intrinsics=np.ones(4), intrinsics_input=np.ones(4))
+    write_tum(folder / "trajectory.tum", timestamps, c2w)
+    if depth is not None:
+        np.savez(folder / "depth.npz", depth=depth.astype(np.float32), frame_indices=np.arange(len(depth)),
+                 intrinsics=np.ones(4))
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_pred_dir_on_real_hololens_via_cli(shared_data, tmp_path):
+    seq = datasets.load("hololens", shared_data, "hololens-000")
+    pred = _noisy(seq.gt_c2w, np.random.default_rng(0), 0.02)
+    _write_pred(tmp_path / "pred" / "hololens-000", pred, seq.timestamps)
+    out = tmp_path / "report"
+    assert main(["pose", "--dataset", "hololens", "--root", str(shared_data), "--pred", str(tmp_path / "pred"),
+                 "--out", str(out)]) == 0
+    row = _rows(out / "per_sequence.csv")[0]
+    expected = ate(pred, seq.gt_c2w).rmse
+    assert float(row["ate_rmse_m"]) == pytest.approx(expected, rel=1e-9)
+    # 3-D noise of sqrt(3) * 2 cm, magnified by 1 / 0.5 when mapped back to the GT scale
+    assert expected == pytest.approx(np.sqrt(3) * 0.02 / 0.5, rel=0.1)
+    assert float(row["align_scale"]) == pytest.approx(2.0, rel=0.01)
+    assert int(row["matched"]) == 373 and int(row["keyframes"]) == 75
+    assert float(row["ate_keyframes_rmse_m"]) > 0
+    table = (out / "table.md").read_text()
+    assert "Ours (this run)" in table and f"{expected:.4f}" in table
+    png = cv2.imread(str(out / "plots" / "hololens-000.png"))
+    assert png is not None and png.shape[0] > 200 and png.std() > 10
+    # An existing report is refused unless --overwrite.
+    assert main(["pose", "--dataset", "hololens", "--root", str(shared_data), "--pred", str(tmp_path / "pred"),
+                 "--out", str(out)]) == 2
+    assert main(["pose", "--dataset", "hololens", "--root", str(shared_data), "--pred", str(tmp_path / "pred"),
+                 "--out", str(out), "--alignment", "se3", "--overwrite"]) == 0
+    assert float(_rows(out / "per_sequence.csv")[0]["ate_rmse_m"]) > 5 * expected  # scale 0.5 uncorrected
+
+
+def test_injected_pipeline_on_real_kitti_writes_runtime(shared_data, tmp_path):
+    seq = datasets.load("kitti", shared_data, "kitti-06-first51")
+    calls = []
+
+    def fake_run_pose(frames, intrinsics, out_dir, *, timestamps=None, distortion=None, config=None,
+                      overwrite=False):
+        n = sum(1 for f in frames if f.shape == (370, 1226, 3))  # consumes the lazy iterator
+        calls.append((n, intrinsics.copy(), config))
+        _write_pred(out_dir, _noisy(seq.gt_c2w, np.random.default_rng(1), 0.1), timestamps)
+        return out_dir
+
+    out = run_pose_benchmark(load_protocol("kitti"), shared_data, tmp_path / "r", pipeline=fake_run_pose,
+                             config={"k": 1})
+    assert calls[0][0] == 51 and np.allclose(calls[0][1], seq.intrinsics) and calls[0][2] == {"k": 1}
+    row = _rows(out / "per_sequence.csv")[0]
+    assert float(row["fps"]) > 0 and row["memory_kind"]
+    assert "Ours (this run)" in (out / "runtime.md").read_text()
+    assert (out / "predictions" / "kitti-06-first51" / "poses.npz").is_file()
+
+
+def test_bonn_report_shows_published_rows_beside_ours(tmp_path):
+    root = tmp_path / "bonn"
+    for name in ("rgbd_bonn_balloon", "rgbd_bonn_crowd"):
+        write_tum_sequence(root / name, 30)
+    preds = tmp_path / "pred"
+    for name in ("rgbd_bonn_balloon", "rgbd_bonn_crowd"):
+        seq = datasets.load("bonn", root, name)
+        _write_pred(preds / name, _noisy(seq.gt_c2w, np.random.default_rng(2), 0.01), seq.timestamps)
+    out = run_pose_benchmark(load_protocol("bonn"), root, tmp_path / "r",
+                             sequences=["rgbd_bonn_balloon", "rgbd_bonn_crowd"], pred_dir=preds)
+    table = (out / "table.md").read_text()
+    for method in ("MASt3R-SLAM", "VGGT", "pi3", "DROID-SLAM", "WildGS-SLAM", "MegaSaM", "ViPE", "WildPose"):
+        assert f"| {method} |" in table
+    assert "| DROID-SLAM | 7.5 | 4.1 | 5.2 | 6.5 | 4.3 | 5.4 | 2.3 | 4.0 | 4.91 |" in table
+    ours = next(r for r in _rows(out / "table.csv") if r["method"] == "Ours (this run)")
+    assert ours["Balloon2"] == "" and float(ours["Balloon"]) > 0  # cm, not evaluated columns empty
+    per = _rows(out / "per_sequence.csv")
+    assert float(ours["Avg."]) == pytest.approx(np.mean([float(r["ate_rmse_cm"]) for r in per]))
+    assert "average over the 2 of 8" in table
+
+
+def test_depth_stride_report(tmp_path):
+    root = tmp_path / "bonn"
+    rng = np.random.default_rng(4)
+    gt_depth = rng.uniform(0.5, 6.0, size=(25, 24, 32))
+    write_tum_sequence(root / "rgbd_bonn_balloon", 25, depth=gt_depth)
+    stored = np.round(gt_depth * 5000) / 5000
+    picked = stored[::10]  # stride 10 -> frames 0, 10, 20
+    pred = 0.5 * picked + 0.2
+    pred[:, :12] = cv2.resize(pred[0], (32, 24))[None, :12]  # some error on half the image
+    pred_small = np.stack([cv2.resize(p, (16, 12), interpolation=cv2.INTER_NEAREST) for p in pred])
+    seq = datasets.load("bonn", root, "balloon").subset(np.arange(0, 25, 10))
+    _write_pred(tmp_path / "pred" / "rgbd_bonn_balloon", seq.gt_c2w, seq.timestamps, depth=pred_small)
+    out = tmp_path / "r"
+    assert main(["depth", "--dataset", "bonn", "--root", str(root), "--stride", "10", "--sequences",
+                 "rgbd_bonn_balloon", "--pred", str(tmp_path / "pred"), "--out", str(out)]) == 0
+    row = _rows(out / "per_sequence.csv")[0]
+    assert int(row["frames"]) == 3
+    assert 0.01 < float(row["abs_rel"]) < 1.0 and 0 < float(row["delta1"]) < 1
+    table = (out / "table.md").read_text()
+    assert "| WildPose | 0.12 | 0.22 | 96.3 |" in table and "Ours (this run)" in table
+    names = sorted(p.name for p in (out / "depth_errors").glob("*.png"))
+    assert names == [f"rgbd_bonn_balloon_{i:06d}.png" for i in (0, 10, 20)]
+    # A perfect affine prediction scores zero once aligned.
+    exact = tmp_path / "exact"
+    _write_pred(exact / "rgbd_bonn_balloon", seq.gt_c2w, seq.timestamps, depth=0.5 * picked + 0.2)
+    out2 = run_depth_benchmark(load_protocol("bonn_depth"), root, tmp_path / "r2", sequences=["balloon"],
+                               pred_dir=exact)
+    assert float(_rows(out2 / "per_sequence.csv")[0]["abs_rel"]) < 1e-6
+
+
+def test_bad_predictions_name_file_and_reason(tmp_path):
+    root = tmp_path / "bonn"
+    write_tum_sequence(root / "rgbd_bonn_balloon", 20)
+    seq = datasets.load("bonn", root, "balloon")
+    proto = load_protocol("bonn")
+    kw = dict(sequences=["balloon"])
+    # Too few poses for the ground truth.
+    _write_pred(tmp_path / "short" / "rgbd_bonn_balloon", seq.gt_c2w[:5], seq.timestamps[:5])
+    with pytest.raises(InputError, match=r"short/rgbd_bonn_balloon/poses.npz: 5 poses for 20 frames"):
+        run_pose_benchmark(proto, root, tmp_path / "r1", pred_dir=tmp_path / "short", **kw)
+    assert not (tmp_path / "r1").exists() and not list(tmp_path.glob(".r1.*"))
+    # Timestamps in another clock.
+    _write_pred(tmp_path / "clock" / "rgbd_bonn_balloon", seq.gt_c2w, seq.timestamps - 1e9)
+    with pytest.raises(InputError, match="within 0.02 s of a ground-truth timestamp"):
+        run_pose_benchmark(proto, root, tmp_path / "r2", pred_dir=tmp_path / "clock", **kw)
+    # A static prediction cannot be Sim(3)-aligned.
+    _write_pred(tmp_path / "static" / "rgbd_bonn_balloon", np.tile(np.eye(4), (20, 1, 1)), seq.timestamps)
+    with pytest.raises(InputError, match="predicted trajectory is degenerate"):
+        run_pose_benchmark(proto, root, tmp_path / "r3", pred_dir=tmp_path / "static", **kw)
+    with pytest.raises(MissingInputError, match="no prediction folder for 'rgbd_bonn_balloon'"):
+        run_pose_benchmark(proto, root, tmp_path / "r4", pred_dir=tmp_path / "none", **kw)
+    with pytest.raises(InputError, match="pipeline 'no_such_module:run' is not available.*--pred"):
+        run_pose_benchmark(proto, root, tmp_path / "r5", pipeline="no_such_module:run", **kw)
+    (tmp_path / "r6").mkdir()
+    with pytest.raises(OutputExistsError):
+        run_pose_benchmark(proto, root, tmp_path / "r6", pred_dir=tmp_path / "static", **kw)
+    # Depth: frame indices outside the strided selection.
+    _write_pred(tmp_path / "deep" / "rgbd_bonn_balloon", seq.gt_c2w, seq.timestamps, depth=np.ones((5, 24, 32)))
+    with pytest.raises(InputError, match=r"depth.npz: frame_indices 0..4 fall outside the 2 frames"):
+        run_depth_benchmark(load_protocol("bonn_depth"), root, tmp_path / "r7", pred_dir=tmp_path / "deep", **kw)

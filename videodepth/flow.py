@@ -1,0 +1,143 @@
+"""Optical-flow pairs for consistent video depth, with forward-backward validity.
+
+Flow convention (docs/conventions.md): a flow from frame i to frame j is ``[H, W, 2]`` (du, dv)
+with ``p_j = p_i + flow(p_i)``. Pairs are ``(i, i + s)`` for the step sizes of
+:class:`FlowConfig`; both directions are computed, because the forward-backward check needs
+them and because the depth optimiser uses each direction as a constraint on its source frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
+import cv2
+import numpy as np
+
+from wildpose.errors import InputError
+
+__all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "compute_step_flows"]
+
+
+class FlowProvider(Protocol):
+    """Anything that maps two RGB frames ``[H, W, 3]`` uint8 to a flow ``[H, W, 2]`` float32."""
+
+    def __call__(self, img_i: np.ndarray, img_j: np.ndarray) -> np.ndarray: ...
+
+
+class DISFlow:
+    """OpenCV DIS optical flow (weight free, CPU).
+
+    Args:
+        preset: ``"ultrafast"``, ``"fast"`` or ``"medium"`` (default; the best quality of the three).
+    """
+
+    _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+                "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+    def __init__(self, preset: str = "medium") -> None:
+        if preset not in self._PRESETS:
+            raise InputError(f"unknown DIS preset {preset!r}; use one of {sorted(self._PRESETS)}")
+        self._dis = cv2.DISOpticalFlow_create(self._PRESETS[preset])
+
+    def __call__(self, img_i: np.ndarray, img_j: np.ndarray) -> np.ndarray:
+        gi = cv2.cvtColor(img_i, cv2.COLOR_RGB2GRAY)
+        gj = cv2.cvtColor(img_j, cv2.COLOR_RGB2GRAY)
+        return self._dis.calc(gi, gj, None).astype(np.float32)
+
+
+@dataclass
+class FlowConfig:
+    """Which pairs get a flow, and when a flow vector is trusted.
+
+    Attributes:
+        steps: frame offsets s of the pairs (i, i + s); MegaSaM uses (1, 2, 4, 8, 15).
+        fb_thresh: a forward vector is valid where ``|f(p) + b(p + f(p))| <`` this (pixels of
+            the flow's resolution; 1.0 as in MegaSaM).
+    """
+
+    steps: tuple[int, ...] = (1, 2, 4, 8, 15)
+    fb_thresh: float = 1.0
+
+    def __post_init__(self) -> None:
+        self.steps = tuple(int(s) for s in self.steps)
+        if not self.steps or min(self.steps) < 1 or len(set(self.steps)) != len(self.steps):
+            raise InputError(f"flow steps must be distinct positive integers, got {self.steps}")
+        if self.fb_thresh <= 0:
+            raise InputError(f"fb_thresh must be > 0, got {self.fb_thresh}")
+
+
+@dataclass
+class StepFlows:
+    """Flows of all pairs with one step size s over a stack of N frames.
+
+    Attributes:
+        step: s.
+        fwd, bwd: ``[N - s, h, w, 2]`` float32 flows i -> i + s and i + s -> i (row k holds the
+            pair (k, k + s)), so that pairs are shifted slices of the frame stack.
+        fwd_valid, bwd_valid: ``[N - s, h, w]`` bool forward-backward validity of each.
+    """
+
+    step: int
+    fwd: np.ndarray
+    bwd: np.ndarray
+    fwd_valid: np.ndarray
+    bwd_valid: np.ndarray
+
+
+def _sample_bilinear(img: np.ndarray, coords: np.ndarray) -> np.ndarray:
+    # img [h, w, C], coords [h, w, 2] (u, v); border-replicated bilinear lookup.
+    return cv2.remap(img, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def fb_valid(fwd: np.ndarray, bwd: np.ndarray, thresh: float = 1.0) -> np.ndarray:
+    """Forward-backward consistency of one flow pair.
+
+    Args:
+        fwd: ``[h, w, 2]`` flow i -> j; bwd: ``[h, w, 2]`` flow j -> i.
+        thresh: pixels.
+    Returns:
+        ``[h, w]`` bool: the target ``p + fwd(p)`` lies inside frame j and
+        ``|fwd(p) + bwd(p + fwd(p))| < thresh``.
+    """
+    h, w = fwd.shape[:2]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    tu, tv = u + fwd[..., 0], v + fwd[..., 1]
+    back = _sample_bilinear(bwd, np.stack([tu, tv], -1))
+    err = np.linalg.norm(fwd + back, axis=-1)
+    inside = (tu >= 0) & (tu <= w - 1) & (tv >= 0) & (tv <= h - 1)
+    return inside & (err < thresh)
+
+
+def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowConfig,
+                       progress=None) -> list[StepFlows]:
+    """Flows of every pair (i, i + s), both directions, for each step s shorter than the clip.
+
+    Args:
+        frames: ``[N, h, w, 3]`` uint8 RGB at the flow resolution.
+        provider: flow function (default choice: :class:`DISFlow`).
+        config: step sizes and forward-backward threshold.
+        progress: optional callable ``progress(n_done_pairs)`` for progress bars.
+    Returns:
+        one :class:`StepFlows` per usable step (steps >= N are dropped).
+    """
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise InputError(f"flow frames must be [N, h, w, 3] uint8, got {frames.shape} {frames.dtype}")
+    n = frames.shape[0]
+    out = []
+    for s in (s for s in config.steps if s < n):
+        fwd = np.stack([provider(frames[k], frames[k + s]) for k in range(n - s)])
+        bwd = np.stack([provider(frames[k + s], frames[k]) for k in range(n - s)])
+        fv = np.stack([fb_valid(f, b, config.fb_thresh) for f, b in zip(fwd, bwd)])
+        bv = np.stack([fb_valid(b, f, config.fb_thresh) for f, b in zip(fwd, bwd)])
+        out.append(StepFlows(s, fwd, bwd, fv, bv))
+        if progress is not None:
+            progress(2 * (n - s))
+    return out
+
+
+def n_pairs(n_frames: int, steps: Sequence[int]) -> int:
+    """Number of directed flow pairs for a clip of ``n_frames``."""
+    return sum(2 * (n_frames - s) for s in steps if s < n_frames)

@@ -1,0 +1,91 @@
+"""``wp-synth``: generate a synthetic dynamic-scene sequence with exact ground truth.
+
+Examples::
+
+    wp-synth --motion orbital --dynamic 3 --frames 120 --seed 7 --out DIR
+    wp-synth --composite ../shared/data/hololens-000 --frames 60 --dynamic 2 --out DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import torch
+
+from wildpose.errors import WildPoseError
+from wildpose.synth.composite import composite, load_posed_rgbd
+from wildpose.synth.config import LAYOUTS, PhotometricConfig, SceneConfig
+from wildpose.synth.motion import CAMERA_MOTIONS
+from wildpose.synth.sequence import generate
+from wildpose.synth.writer import write_tum
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = SceneConfig()
+    p = argparse.ArgumentParser(prog="wp-synth", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", required=True, help="output folder (TUM RGB-D layout)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("--motion", choices=CAMERA_MOTIONS, default=d.motion, help="camera motion")
+    p.add_argument("--layout", choices=LAYOUTS, default=d.layout)
+    p.add_argument("--frames", type=int, default=d.frames)
+    p.add_argument("--fps", type=float, default=d.fps)
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--speed", type=float, default=d.speed_px,
+                   help="mean static image motion per frame, pixels at 512 px width")
+    p.add_argument("--dynamic", type=int, default=d.dynamic, help="independently moving objects")
+    p.add_argument("--transient", type=int, default=d.transient,
+                   help="objects that move during part of the sequence only")
+    p.add_argument("--pushed", action="store_true", help="add an object pushed with the camera")
+    p.add_argument("--static", type=int, default=None,
+                   help=f"static objects (default {d.static_objects}; 0 in composite mode)")
+    p.add_argument("--coverage", type=float, default=d.coverage,
+                   help="target image fraction covered by moving objects")
+    p.add_argument("--exposure", type=float, default=0.0, help="exposure changes, stops")
+    p.add_argument("--noise", type=float, default=0.0, help="sensor noise, 8-bit levels")
+    p.add_argument("--blur", type=float, default=0.0, help="motion blur, shutter fraction")
+    p.add_argument("--jpeg", type=int, default=0, help="JPEG quality (0 = off)")
+    p.add_argument("--composite", metavar="DIR", default=None,
+                   help="insert the objects into this real static RGB-D sequence "
+                        "(rgb/, depth/ in mm, poses.txt, K.txt) instead of a synthetic room")
+    p.add_argument("--start", type=int, default=0, help="composite: first frame")
+    p.add_argument("--stride", type=int, default=1, help="composite: frame stride")
+    p.add_argument("--no-video", action="store_true", help="do not write rgb.mp4")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    static = args.static if args.static is not None else (0 if args.composite else SceneConfig().static_objects)
+    cfg = SceneConfig(height=args.height, width=args.width, frames=args.frames, fps=args.fps,
+                      seed=args.seed, layout=args.layout, motion=args.motion,
+                      speed_px=args.speed, dynamic=args.dynamic, transient=args.transient,
+                      pushed=args.pushed, static_objects=static, coverage=args.coverage,
+                      photometric=PhotometricConfig(exposure=args.exposure, noise=args.noise,
+                                                    motion_blur=args.blur,
+                                                    jpeg_quality=args.jpeg))
+    try:
+        if args.composite:
+            rgb, depth, c2w, intr = load_posed_rgbd(args.composite, args.start, args.frames,
+                                                    args.stride)
+            seq = composite(rgb, depth, c2w, intr, cfg)
+        else:
+            seq = generate(cfg)
+        out = write_tum(seq, args.out, overwrite=args.overwrite, video=not args.no_video,
+                        config=cfg)
+    except WildPoseError as err:
+        print(f"wp-synth: error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({"out": str(out), "frames": len(seq), **seq.info}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""Camera calibration: parsing from the command line or a file, validation, and the effect
+of resizing and cropping on pinhole intrinsics.
+
+Intrinsics are ``[4] = (fx, fy, cx, cy)`` in pixels of the image they belong to, pixel
+centres at integer coordinates (see docs/conventions.md). Distortion coefficients are in
+OpenCV order ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, tx, ty]]]])``.
+
+Accepted inputs of :func:`parse_intrinsics`:
+
+- values: ``fx fy cx cy`` (each string may itself hold several numbers separated by
+  spaces or commas), optionally followed by distortion coefficients;
+- a ``.txt`` file with the same numbers, or a 3x3 camera matrix ``K`` (e.g. HoloLens
+  ``K.txt``), or a 3x4 projection matrix ``P = K [I | t]`` on the first line (e.g. KITTI
+  ``calib.txt``, one matrix per camera, optionally labelled ``P0: ...``: the first is used).
+  ``#`` starts a comment;
+- a ``.json`` / ``.yaml`` / ``.yml`` file with keys ``fx, fy, cx, cy``, optional
+  ``distortion`` (or ``dist_coeffs``) and optional ``width`` and ``height`` of the image the
+  calibration belongs to.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..errors import InputError, MissingInputError
+
+__all__ = ["Calibration", "parse_intrinsics", "validate", "resize_intrinsics",
+           "crop_intrinsics"]
+
+# Coefficient counts that cv2.initUndistortRectifyMap accepts.
+_DISTORTION_COUNTS = (4, 5, 8, 12, 14)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A pinhole camera with optional lens distortion.
+
+    intrinsics: [4] float64 (fx, fy, cx, cy) in pixels of the calibrated image.
+    distortion: [k] float64 OpenCV coefficients (k in 4, 5, 8, 12, 14), or None for an ideal
+        pinhole; all-zero coefficients are stored as None.
+    size: (H, W) of the image the calibration belongs to, or None when unknown.
+    """
+
+    intrinsics: np.ndarray
+    distortion: np.ndarray | None = None
+    size: tuple[int, int] | None = None
+
+    def __post_init__(self):
+        intr = np.asarray(self.intrinsics, dtype=np.float64).reshape(-1)
+        if intr.shape != (4,):
+            raise InputError(f"intrinsics need 4 values (fx, fy, cx, cy), got {intr.size}")
+        if not np.isfinite(intr).all():
+            raise InputError(f"intrinsics are not finite: (fx, fy, cx, cy) = {intr.tolist()}")
+        object.__setattr__(self, "intrinsics", intr)
+        dist = self.distortion
+        if dist is not None:
+            dist = np.asarray(dist, dtype=np.float64).reshape(-1)
+            if dist.size not in _DISTORTION_COUNTS:
+                raise InputError(f"distortion needs {', '.join(map(str, _DISTORTION_COUNTS))} "
+                                 f"coefficients (OpenCV order k1 k2 p1 p2 [k3 ...]), "
+                                 f"got {dist.size}")
+            if not np.isfinite(dist).all():
+                raise InputError(f"distortion coefficients are not finite: {dist.tolist()}")
+            if not dist.any():
+                dist = None
+        object.__setattr__(self, "distortion", dist)
+        if self.size is not None:
+            h, w = (int(s) for s in self.size)
+            if h <= 0 or w <= 0:
+                raise InputError(f"calibration image size must be positive, got {h}x{w} (HxW)")
+            object.__setattr__(self, "size", (h, w))
+
+    @property
+    def K(self) -> np.ndarray:
+        """The 3x3 camera matrix (float64)."""
+        fx, fy, cx, cy = self.intrinsics
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def parse_intrinsics(values: list[str] | None = None,
+                     file: str | Path | None = None) -> Calibration:
+    """Calibration from command-line values or from a file (exactly one of the two).
+
+    See the module docstring for the accepted forms. Raises InputError for a malformed
+    input and MissingInputError for a missing file; the result is not yet checked against
+    the image (use :func:`validate`).
+    """
+    if (values is None) == (file is None):
+        raise InputError("give the intrinsics either as values (fx fy cx cy) or as a file, "
+                         "exactly one of the two")
+    if values is not None:
+        return _from_numbers(_parse_numbers(" ".join(values), "intrinsics values"),
+                             "intrinsics values")
+    path = Path(file)
+    if not path.is_file():
+        raise MissingInputError(f"intrinsics file not found: {path}")
+    suffix = path.suffix.lower()
+    if suffix in (".json", ".yaml", ".yml"):
+        return _from_mapping(path)
+    if suffix == ".txt":
+        return _from_text(path)
+    raise InputError(f"intrinsics file {path}: unsupported extension {suffix!r} "
+                     "(use .txt, .json, .yaml or .yml)")
+
+
+def validate(calib: Calibration, image_size: tuple[int, int]) -> Calibration:
+    """Checks a calibration against the input images and returns it with ``size`` set.
+
+    image_size: (H, W) of the input images. Raises InputError for a non-positive focal
+    length, a principal point outside the image, or a calibration made
+    for another image size.
+    """
+    h, w = (int(s) for s in image_size)
+    fx, fy, cx, cy = calib.intrinsics
+    if fx <= 0 or fy <= 0:
+        raise InputError(f"focal lengths must be positive, got fx={fx} fy={fy}")
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        raise InputError(f"principal point (cx={cx}, cy={cy}) lies outside the {h}x{w} (HxW) "
+                         "image; are the intrinsics for another resolution or in another order "
+                         "(expected fx fy cx cy)?")
+    if calib.size is not None and calib.size != (h, w):
+        raise InputError(f"the calibration is for {calib.size[0]}x{calib.size[1]} (HxW) images "
+                         f"but the input is {h}x{w}; rescale the intrinsics to the input "
+                         "resolution")
+    return Calibration(calib.intrinsics, calib.distortion, (h, w))
+
+
+def resize_intrinsics(intrinsics, sx: float, sy: float | None = None) -> np.ndarray:
+    """Intrinsics [..., 4] of an image resized by ``sx`` along u and ``sy`` (default ``sx``)
+    along v, for resizers that map pixel centres as ``u' = (u + 0.5) * s - 0.5`` (OpenCV's
+    cv2.resize, torch ``align_corners=False``)."""
+    sy = sx if sy is None else sy
+    fx, fy, cx, cy = np.moveaxis(np.asarray(intrinsics, dtype=np.float64), -1, 0)
+    return np.stack([fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5], -1)
+
+
+def crop_intrinsics(intrinsics, top: int, left: int) -> np.ndarray:
+    """Intrinsics [..., 4] of the crop whose top-left pixel is (u, v) = (left, top)."""
+    out = np.array(intrinsics, dtype=np.float64)
+    out[..., 2] -= left
+    out[..., 3] -= top
+    return out
+
+
+def _parse_numbers(text: str, what: str) -> list[float]:
+    tokens = [t for t in re.split(r"[\s,;]+", text) if t]
+    try:
+        return [float(t) for t in tokens]
+    except ValueError as exc:
+        raise InputError(f"{what}: not a number ({exc})") from None
+
+
+def _from_numbers(numbers: list[float], what: str) -> Calibration:
+    n = len(numbers)
+    if n in (9, 12):
+        m = np.asarray(numbers).reshape(3, n // 3)
+        # A camera (3x3) or projection (3x4) matrix has a zero below fx and a last row
+        # (0, 0, 1, ...); read as "fx fy cx cy + 5 or 8 distortion coefficients" that would
+        # mean fy = 0, so the two readings cannot be confused.
+        if m[1, 0] == 0 and np.array_equal(m[2, :3], [0.0, 0.0, 1.0]):
+            if m[0, 1] != 0:
+                raise InputError(f"{what}: camera matrices with skew (K[0,1] = {m[0, 1]}) are "
+                                 "not supported")
+            return Calibration([m[0, 0], m[1, 1], m[0, 2], m[1, 2]])
+    if n < 4 or (n > 4 and n - 4 not in _DISTORTION_COUNTS):
+        raise InputError(f"{what}: expected fx fy cx cy (4 numbers), optionally followed by "
+                         f"{'/'.join(map(str, _DISTORTION_COUNTS))} distortion coefficients, "
+                         f"or a 3x3 camera matrix; got {n} numbers")
+    return Calibration(numbers[:4], numbers[4:] or None)
+
+
+def _from_text(path: Path) -> Calibration:
+    lines = []
+    for line in path.read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            lines.append(line)
+    # Labels such as KITTI's "P0:" are dropped; a first line of 12 numbers is a projection
+    # matrix on its own (KITTI calib.txt lists one per camera: the first is used).
+    lines = [re.sub(r"^[A-Za-z_][\w.]*\s*:", "", ln) for ln in lines]
+    first = _parse_numbers(lines[0], f"intrinsics file {path}") if lines else []
+    text = lines[0] if len(first) == 12 else " ".join(lines)
+    return _from_numbers(_parse_numbers(text, f"intrinsics file {path}"),
+                         f"intrinsics file {path}")
+
+
+def _from_mapping(path: Path) -> Calibration:
+    try:
+        text = path.read_text()
+        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as exc:
+        raise InputError(f"intrinsics file {path}: cannot parse ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"intrinsics file {path}: expected a mapping with keys fx, fy, cx, cy")
+    missing = [k for k in ("fx", "fy", "cx", "cy") if k not in data]
+    if missing:
+        raise InputError(f"intrinsics file {path}: missing key(s) {', '.join(missing)}")
+    if "distortion" in data and "dist_coeffs" in data:
+        raise InputError(f"intrinsics file {path}: give either 'distortion' or 'dist_coeffs', "
+                         "not both")
+    dist = data.get("distortion", data.get("dist_coeffs"))
+    if ("width" in data) != ("height" in data):
+        raise InputError(f"intrinsics file {path}: give both width and height, or neither")
+    try:
+        intr = [float(data[k]) for k in ("fx", "fy", "cx", "cy")]
+        dist = None if dist is None else [float(d) for d in np.ravel(dist)]
+        size = (int(data["height"]), int(data["width"])) if "width" in data else None
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"intrinsics file {path}: not a number ({exc})") from None
+    try:
+        return Calibration(intr, dist, size)
+    except InputError as exc:
+        raise InputError(f"intrinsics file {path}: {exc}") from None

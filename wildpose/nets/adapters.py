@@ -1,0 +1,70 @@
+"""Adapters from MASt3R encoder tokens (1/16 resolution) to the 1/8-resolution feature maps
+of the update operator (paper supplement, "Architecture of the flow feature and context
+encoders"):
+
+    1x1 conv (enc_dim -> mid) -> norm -> ReLU -> 2 residual blocks -> transposed conv
+    (kernel 4, stride 2: 1/16 -> 1/8) -> ReLU -> 1x1 conv (mid -> out)
+
+The flow-feature adapter uses instance norm and 128 output channels (correlation features);
+the context adapter uses no norm and 256 outputs, split by the operator into the GRU's
+initial hidden state (tanh) and its per-frame input (ReLU), as in DROID-SLAM.
+"""
+
+from __future__ import annotations
+
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..errors import InputError
+
+__all__ = ["FeatureAdapter", "ResidualBlock"]
+
+
+def _norm(kind: str, channels: int) -> nn.Module:
+    if kind == "instance":
+        return nn.InstanceNorm2d(channels)
+    if kind == "none":
+        return nn.Identity()
+    raise InputError(f"adapter norm must be 'instance' or 'none', got {kind!r}")
+
+
+class ResidualBlock(nn.Module):
+    """Two 3x3 convolutions with norm and ReLU, added to the input (DROID's encoder block)."""
+
+    def __init__(self, channels: int, norm: str):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.norm1 = _norm(norm, channels)
+        self.norm2 = _norm(norm, channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = F.relu(self.norm1(self.conv1(x)))
+        y = F.relu(self.norm2(self.conv2(y)))
+        return F.relu(x + y)
+
+
+class FeatureAdapter(nn.Module):
+    """Encoder tokens [B, in_dim, gh, gw] -> feature map [B, out_dim, 2 gh, 2 gw].
+
+    Args:
+        in_dim: channels of the encoder tokens (1024 for ViT-L).
+        mid_dim: working channels (256).
+        out_dim: output channels (flow features 128, context 256).
+        norm: "instance" (flow features) or "none" (context).
+    """
+
+    def __init__(self, in_dim: int = 1024, mid_dim: int = 256, out_dim: int = 128,
+                 norm: str = "instance"):
+        super().__init__()
+        self.proj = nn.Conv2d(in_dim, mid_dim, 1)
+        self.norm = _norm(norm, mid_dim)
+        self.res1 = ResidualBlock(mid_dim, norm)
+        self.res2 = ResidualBlock(mid_dim, norm)
+        self.up = nn.ConvTranspose2d(mid_dim, mid_dim, 4, stride=2, padding=1)
+        self.out = nn.Conv2d(mid_dim, out_dim, 1)
+
+    def forward(self, tokens: Tensor) -> Tensor:
+        x = F.relu(self.norm(self.proj(tokens)))
+        x = self.res2(self.res1(x))
+        return self.out(F.relu(self.up(x)))

@@ -1,0 +1,152 @@
+"""Correlation pyramid of DROID-SLAM / RAFT: all-pairs feature correlation of an edge,
+average-pooled over the second frame's pixels into levels, looked up in a window around
+the current coordinates.
+
+For edge e with feature maps f1, f2 [C, h, w] (1/8 resolution), level l holds
+
+    corr_l(p, q) = avgpool_{2^l}( <f1(p), f2(.)> / sqrt(C) )(q),   q on an (h / 2^l, w / 2^l) grid,
+
+and the lookup at coordinates x (pixels of frame j at 1/8 resolution) bilinearly samples
+``corr_l(p, x / 2^l + (a - r, b - r))`` for a, b in 0..2r, with zeros outside the map. The
+window is flattened as ``a * (2r + 1) + b`` where a steps in x and b in y (DROID's / RAFT's
+order). Output: [E, levels * (2r + 1)^2, h, w], level-major.
+
+Two equivalent evaluations (pooling and bilinear sampling are linear in f2, so the lookup
+equals the dot product of f1(p) with the pooled, sampled f2):
+
+- :func:`build_corr_pyramid` + :func:`lookup_corr_pyramid`: DROID's precomputed volume,
+  ``h * w * h * w * 4 / 3`` values per edge (about 12.6 M at 48 x 64), fast lookups;
+- :func:`pool_features` + :func:`lookup_corr_features`: nothing per edge is stored, each
+  lookup samples C-channel features (memory-light, for long videos or small machines).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..errors import InputError
+
+__all__ = ["build_corr_pyramid", "lookup_corr_pyramid", "pool_features",
+           "lookup_corr_features", "window_offsets"]
+
+
+def _check_fmaps(f1: Tensor, f2: Tensor) -> None:
+    if f1.dim() != 4 or f1.shape != f2.shape:
+        raise InputError(f"correlation: feature maps must both be [E, C, h, w], got "
+                         f"{list(f1.shape)} and {list(f2.shape)}")
+
+
+def build_corr_pyramid(fmap1: Tensor, fmap2: Tensor, levels: int = 4) -> list[Tensor]:
+    """Correlation volumes [E, h * w, h / 2^l, w / 2^l] for l = 0..levels-1 (floor sizes)."""
+    _check_fmaps(fmap1, fmap2)
+    e, c, h, w = fmap1.shape
+    corr = torch.einsum("ecp,ecq->epq", fmap1.flatten(2), fmap2.flatten(2)) / math.sqrt(c)
+    corr = corr.reshape(e * h * w, 1, h, w)
+    pyramid = [corr]
+    for _ in range(levels - 1):
+        corr = F.avg_pool2d(corr, 2, stride=2)
+        pyramid.append(corr)
+    return [v.reshape(e, h * w, *v.shape[-2:]) for v in pyramid]
+
+
+def window_offsets(radius: int, device=None, dtype=torch.float32) -> Tensor:
+    """Window offsets [(2r + 1)^2, 2] = (dx, dy); index a * (2r + 1) + b has dx = a - r,
+    dy = b - r."""
+    d = torch.arange(-radius, radius + 1, device=device, dtype=dtype)
+    dx, dy = torch.meshgrid(d, d, indexing="ij")
+    return torch.stack([dx.flatten(), dy.flatten()], dim=-1)
+
+
+def _sample_grid(coords: Tensor, level: int, radius: int, size: tuple[int, int]) -> Tensor:
+    """Normalised sampling grid [E, h * w, K, 2] of the window at one level."""
+    hl, wl = size
+    centre = coords.reshape(coords.shape[0], -1, 1, 2) / 2 ** level
+    pts = centre + window_offsets(radius, coords.device, coords.dtype)
+    # Pixel centres at integer coordinates: x -> (2x + 1) / W - 1 with align_corners=False.
+    size_xy = torch.tensor([wl, hl], device=coords.device, dtype=coords.dtype)
+    return (2 * pts + 1) / size_xy - 1.0
+
+
+def _check_coords(coords: Tensor, e: int, h: int, w: int) -> None:
+    if coords.shape != (e, h, w, 2):
+        raise InputError(f"correlation lookup: `coords` has shape {list(coords.shape)}, "
+                         f"expected [{e}, {h}, {w}, 2]")
+
+
+def _gather_bilinear(vol: Tensor, pts: Tensor) -> Tensor:
+    """Bilinear samples [E, P, K] (float32) of maps vol [E, P, hl, wl] (any dtype) at pixel
+    coordinates pts [E, P, K, 2] (float32), zero outside. Gathering the four corners keeps
+    the coordinates in float32 whatever the volume's precision."""
+    e, p, hl, wl = vol.shape
+    flat = vol.reshape(e, p, hl * wl)
+    x, y = pts[..., 0], pts[..., 1]
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    out = torch.zeros(pts.shape[:-1], dtype=torch.float32, device=vol.device)
+    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        xi, yi = x0 + dx, y0 + dy
+        inside = (xi >= 0) & (xi <= wl - 1) & (yi >= 0) & (yi <= hl - 1)
+        idx = (yi.clamp(0, hl - 1) * wl + xi.clamp(0, wl - 1)).long()
+        wgt = (fx if dx else 1 - fx) * (fy if dy else 1 - fy) * inside
+        out = out + torch.gather(flat, 2, idx.reshape(e, p, -1)).float() * wgt
+    return out
+
+
+def lookup_corr_pyramid(pyramid: list[Tensor], coords: Tensor, radius: int = 3) -> Tensor:
+    """Window lookup in precomputed volumes (from :func:`build_corr_pyramid`).
+
+    Args:
+        pyramid: levels [E, h * w, h_l, w_l] (float32, or float16 to halve the memory).
+        coords: [E, h, w, 2] pixel coordinates (u, v) in frame j at level-0 resolution.
+        radius: window radius r.
+
+    Returns:
+        [E, levels * (2r + 1)^2, h, w] float32.
+    """
+    e, hw = pyramid[0].shape[:2]
+    h, w = coords.shape[1:3]
+    _check_coords(coords, e, h, w)
+    if h * w != hw:
+        raise InputError(f"correlation lookup: `coords` covers {h}x{w} pixels, the volume {hw}")
+    offsets = window_offsets(radius, coords.device)
+    centre = coords.float().reshape(e, hw, 1, 2)
+    out = [_gather_bilinear(vol, centre / 2 ** level + offsets)
+           for level, vol in enumerate(pyramid)]
+    return torch.cat(out, dim=-1).reshape(e, h, w, -1).permute(0, 3, 1, 2)
+
+
+def pool_features(fmap: Tensor, levels: int = 4) -> list[Tensor]:
+    """Average-pooled copies [E, C, h / 2^l, w / 2^l] of frame j's features (floor sizes)."""
+    out = [fmap]
+    for _ in range(levels - 1):
+        out.append(F.avg_pool2d(out[-1], 2, stride=2))
+    return out
+
+
+def lookup_corr_features(fmap1: Tensor, pooled2: list[Tensor], coords: Tensor,
+                         radius: int = 3) -> Tensor:
+    """The same lookup as :func:`lookup_corr_pyramid`, evaluated from features.
+
+    Args:
+        fmap1: [E, C, h, w] features of frame i.
+        pooled2: :func:`pool_features` of frame j's features.
+        coords: [E, h, w, 2] coordinates in frame j.
+        radius: window radius r.
+
+    Returns:
+        [E, levels * (2r + 1)^2, h, w].
+    """
+    _check_fmaps(fmap1, pooled2[0])
+    e, c, h, w = fmap1.shape
+    _check_coords(coords, e, h, w)
+    f1 = fmap1.flatten(2)[:, :, :, None]  # [E, C, hw, 1]
+    out = []
+    for level, f2 in enumerate(pooled2):
+        grid = _sample_grid(coords.float(), level, radius, f2.shape[-2:]).to(f2.dtype)
+        s = F.grid_sample(f2, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        out.append((s * f1).sum(1) / math.sqrt(c))  # [E, hw, K]
+    return torch.cat(out, dim=-1).reshape(e, h, w, -1).permute(0, 3, 1, 2)

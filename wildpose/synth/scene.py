@@ -1,0 +1,496 @@
+"""Synthetic scenes: construction from a config, rendering, and exact ground-truth flow.
+
+A :class:`Scene` is an optional enclosing layout (room or street canyon, world frame) plus
+objects, each a primitive with a motion ``pose(t)`` (object-to-world). Object ids in
+rendered maps: 0 = layout / background, ``k + 1`` = ``scene.objects[k]``, -1 = nothing
+hit (only possible without a layout, i.e. in composite mode).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from wildpose.synth.config import SceneConfig
+from wildpose.synth.motion import (CameraPath, FixedMotion, IndependentMotion, PushedMotion,
+                                   TransientMotion, camera_path, make_pose, rotation)
+from wildpose.synth.raycast import Hits, Primitive, Rays, cast, surface
+from wildpose.synth.texture import TextureBank, make_tile
+
+ROLES = ("static", "dynamic", "transient", "pushed")
+# Keep-out distance between the camera centre and any object surface (metres).
+_CLEARANCE = 0.3
+# Relative depth tolerance of the exact occlusion test (rounding only; geometry is exact).
+_OCCLUSION_RTOL = 1e-3
+
+
+@dataclass
+class SceneObject:
+    """A primitive with a motion; ``role`` is one of :data:`ROLES`."""
+
+    prim: Primitive
+    motion: FixedMotion | IndependentMotion | TransientMotion | PushedMotion
+    role: str
+
+
+@dataclass
+class Scene:
+    """Everything needed to render any frame and any frame pair's ground truth.
+
+    Attributes:
+        layout: the enclosing room/street primitive (identity pose), or None.
+        objects: the objects; id ``k + 1`` is ``objects[k]``.
+        bank: textures of all surfaces.
+        intrinsics: ``[4]`` (fx, fy, cx, cy); height, width: image size.
+        blur_px: texture filtering sigma in pixels.
+    """
+
+    layout: Primitive | None
+    objects: list[SceneObject]
+    bank: TextureBank
+    intrinsics: np.ndarray
+    height: int
+    width: int
+    blur_px: float
+
+    def object_poses(self, t: float) -> np.ndarray:
+        """``[K, 4, 4]`` object-to-world poses at time ``t``."""
+        return np.stack([o.motion.pose(t) for o in self.objects]) if self.objects \
+            else np.zeros((0, 4, 4))
+
+    def moving_ids(self, t: float) -> np.ndarray:
+        """Ids of the objects whose velocity is non-zero at time ``t``."""
+        return np.array([k + 1 for k, o in enumerate(self.objects) if o.motion.moving(t)],
+                        dtype=np.int64)
+
+    def primitives(self) -> list[Primitive]:
+        """The primitives in cast order: the layout (if any), then the objects."""
+        prims = [o.prim for o in self.objects]
+        return prims if self.layout is None else [self.layout] + prims
+
+    def cast(self, rays: Rays, c2w: np.ndarray, t: float,
+             intrinsics: np.ndarray | None = None) -> tuple[Hits, torch.Tensor]:
+        """Casts rays at time ``t`` from a camera at ``c2w``.
+
+        Returns:
+            hits (``index`` into :meth:`primitives`), and ``[M]`` long object ids
+            (0 layout, k+1 objects, -1 nothing).
+        """
+        prims = [o.prim for o in self.objects]
+        poses = list(self.object_poses(t))
+        if self.layout is not None:
+            prims, poses = [self.layout] + prims, [np.eye(4)] + poses
+        intr = self.intrinsics if intrinsics is None else intrinsics
+        hits = cast(rays, c2w, intr, prims, poses)
+        shift = 0 if self.layout is not None else 1
+        ids = torch.where(hits.index >= 0, hits.index + shift, hits.index)
+        return hits, ids
+
+    def colour(self, rays: Rays, hits: Hits) -> torch.Tensor:
+        """``[M, 3]`` float32 RGB in [0, 1] of cast rays (0 where nothing was hit)."""
+        surf = surface(rays, hits, self.primitives())
+        t, uv, cos = hits.t, surf.uv, surf.cos
+        partial = not bool(surf.hit.all())
+        if partial:  # keep the lookup finite where nothing was hit
+            t = torch.where(surf.hit, t, torch.ones_like(t))
+            uv = torch.where(surf.hit, uv, torch.zeros_like(uv))
+            cos = torch.where(surf.hit, cos, torch.ones_like(cos))
+        # pixel footprint on the surface, widened at grazing angles (isotropic filtering)
+        footprint = t / (float(self.intrinsics[0]) * cos.clamp_min(0.15))
+        rgb = self.bank.sample(uv, surf.slot, footprint, self.blur_px) * surf.shade[:, None]
+        return torch.where(surf.hit[:, None], rgb, torch.zeros_like(rgb)) if partial else rgb
+
+    def render(self, c2w: np.ndarray, t: float, rays: Rays | None = None):
+        """Renders one image.
+
+        Args:
+            c2w: ``[4, 4]`` camera pose; t: time (s) of the object poses.
+            rays: the image rays (made from the scene's intrinsics when None).
+
+        Returns:
+            rgb ``[H, W, 3]`` float32 in [0, 1]; depth ``[H, W]`` float32 metres (0 where
+            nothing was hit); ids ``[H, W]`` int16 object ids.
+        """
+        rays = Rays.image(self.height, self.width, self.intrinsics) if rays is None else rays
+        hits, ids = self.cast(rays, c2w, t)
+        rgb = self.colour(rays, hits).view(self.height, self.width, 3)
+        depth = torch.where(ids >= 0, hits.t, torch.zeros_like(hits.t))
+        return (rgb.numpy(), depth.view(self.height, self.width).numpy(),
+                ids.view(self.height, self.width).numpy().astype(np.int16))
+
+    def motion_between(self, t_i: float, t_j: float) -> tuple[np.ndarray, np.ndarray]:
+        """World-frame motion of every id from time i to j.
+
+        Returns:
+            ``[K + 2, 4, 4]`` transforms indexed by ``id + 1`` (slot 0 for id -1, slot 1
+            the static background, then objects): ``T_k(j) T_k(i)^-1``; and ``[K + 2]``
+            bool, whether the id moved between i and j.
+        """
+        pi, pj = self.object_poses(t_i), self.object_poses(t_j)
+        rel = pj @ np.linalg.inv(pi) if len(pi) else np.zeros((0, 4, 4))
+        moved = np.array([not np.array_equal(a, b) for a, b in zip(pi, pj)], dtype=bool)
+        eye = np.broadcast_to(np.eye(4), (2, 4, 4))
+        return np.concatenate([eye, rel]), np.concatenate([[False, False], moved])
+
+    def occluded(self, c2w_j: np.ndarray, t_j: float, pix: torch.Tensor,
+                 z: torch.Tensor) -> torch.Tensor:
+        """Whether points projecting to ``pix [2, M]`` at depth ``z [M]`` in camera j are
+        hidden: exact visibility by casting the rays through the exact sub-pixel points."""
+        rays = Rays.from_pixels(pix, self.intrinsics)
+        hits, _ = self.cast(rays, c2w_j, t_j)
+        zf = z.to(torch.float32)
+        return hits.t < zf * (1.0 - _OCCLUSION_RTOL)
+
+
+def transport(depth: np.ndarray, ids: np.ndarray, c2w_i: np.ndarray, c2w_j: np.ndarray,
+              intrinsics: np.ndarray, motion: np.ndarray):
+    """Moves every pixel's 3-D point of frame i to time j and projects it into camera j.
+
+    Args:
+        depth: ``[H, W]`` float32 depth of frame i (0 = missing).
+        ids: ``[H, W]`` object ids of frame i.
+        c2w_i, c2w_j: ``[4, 4]`` camera poses.
+        intrinsics: ``[4]`` (fx, fy, cx, cy), shared by both frames.
+        motion: ``[K + 2, 4, 4]`` world-frame motion per ``id + 1``
+            (see :meth:`Scene.motion_between`).
+
+    Returns:
+        pix ``[2, H*W]`` float64 positions in frame j, z ``[H*W]`` float64 depth in frame j,
+        base ``[2, H*W]`` the pixel positions in frame i.
+    """
+    h, w = depth.shape
+    fx, fy, cx, cy = (float(x) for x in intrinsics)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64),
+                          torch.arange(w, dtype=torch.float64), indexing="ij")
+    u, v = u.reshape(-1), v.reshape(-1)
+    d = torch.from_numpy(depth.astype(np.float64)).reshape(-1)
+    pts = torch.stack([(u - cx) / fx * d, (v - cy) / fy * d, d])
+    # camera i -> world -> (motion of the point's object) -> camera j, one transform per id
+    chain = torch.from_numpy(np.linalg.inv(c2w_j)[None] @ motion @ c2w_i[None])
+    out = chain[1, :3, :3] @ pts + chain[1, :3, 3:]
+    flat = torch.from_numpy(ids.reshape(-1).astype(np.int64))
+    for k in range(2, len(chain)):
+        sel = torch.nonzero(flat == k - 1)[:, 0]
+        if sel.numel():
+            out[:, sel] = chain[k, :3, :3] @ pts[:, sel] + chain[k, :3, 3:]
+    z = out[2]
+    zs = torch.where(z.abs() > 1e-12, z, torch.full_like(z, 1e-12))
+    pix = torch.stack([fx * out[0] / zs + cx, fy * out[1] / zs + cy])
+    return pix, z, torch.stack([u, v])
+
+
+def pair_flow(depth: np.ndarray, ids: np.ndarray, c2w_i: np.ndarray, c2w_j: np.ndarray,
+              intrinsics: np.ndarray, motion: np.ndarray, moved_id: np.ndarray,
+              occluder: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]):
+    """Ground truth of a frame pair from frame i's depth and ids and the motions.
+
+    Args:
+        depth, ids, c2w_i, c2w_j, intrinsics, motion: as in :func:`transport`.
+        moved_id: ``[K + 2]`` bool per ``id + 1``, whether that id moved between i and j.
+        occluder: ``(pix [2, M], z [M]) -> [M] bool``, hidden in frame j.
+
+    Returns:
+        flow ``[H, W, 2]`` float32 (p_j = p_i + flow; 0 where frame i has no depth);
+        occluded ``[H, W]`` bool (hidden in j, outside j, behind camera j, or no depth in
+        i); moved ``[H, W]`` bool (the 3-D point of the pixel moved between i and j).
+    """
+    h, w = depth.shape
+    pix, z, base = transport(depth, ids, c2w_i, c2w_j, intrinsics, motion)
+    has_depth = torch.from_numpy(depth.reshape(-1) > 0)
+    flow = torch.where(has_depth, pix - base, torch.zeros_like(base)).to(torch.float32)
+    visible = has_depth & (z > 1e-6) & (pix[0] >= -0.5) & (pix[0] <= w - 0.5) \
+        & (pix[1] >= -0.5) & (pix[1] <= h - 0.5)
+    idx = torch.nonzero(visible)[:, 0]
+    visible[idx] = ~occluder(pix[:, idx], z[idx])
+    moved = moved_id[ids.astype(np.int64) + 1]
+    return (flow.T.reshape(h, w, 2).numpy(), (~visible).view(h, w).numpy(), moved)
+
+
+# ----------------------------------------------------------------------------- building
+
+def _rng(seed: int, stream: int) -> np.random.Generator:
+    """Independent, platform-independent random stream ``stream`` of a seed."""
+    return np.random.default_rng([int(seed), stream])
+
+
+def _layout(cfg: SceneConfig, rng: np.random.Generator):
+    """The enclosing box and its six face textures.
+
+    Face order ``2*axis + (normal > 0)``: +x wall, -x wall, floor (y = +h, y is down),
+    ceiling / sky, +z wall, -z wall.
+    """
+    if cfg.layout == "room":
+        half = np.array([rng.uniform(3.0, 5.0), rng.uniform(1.4, 1.7), rng.uniform(3.0, 5.0)])
+        wall = [str(rng.choice(["noise", "tiles", "bricks", "blobs", "checker"])) for _ in range(4)]
+        kinds = [wall[0], wall[1], str(rng.choice(["planks", "tiles", "checker"])),
+                 str(rng.choice(["tiles", "noise"])), wall[2], wall[3]]
+        tiles = [rng.uniform(1.0, 2.0) for _ in range(6)]
+    else:
+        half = np.array([rng.uniform(5.0, 7.0), 13.0, rng.uniform(25.0, 35.0)])
+        kinds = ["bricks", "tiles", "noise", "sky", "bricks", "tiles"]
+        tiles = [rng.uniform(2.5, 4.0), rng.uniform(2.5, 4.0), rng.uniform(1.5, 2.5), 30.0,
+                 rng.uniform(3.0, 5.0), rng.uniform(3.0, 5.0)]
+    shade = rng.uniform(0.75, 1.0, 6)
+    prim = Primitive("room", half, slot=0, face_shade=shade)
+    return prim, [make_tile(rng, k, cfg.texture_size) for k in kinds], tiles
+
+
+def _object_shape(rng: np.random.Generator, kind: str, radius: float):
+    """Primitive kind and size with bounding radius ``radius``; ``kind`` may be "slab"."""
+    if kind == "sphere":
+        return "sphere", np.array([radius])
+    if kind == "cylinder":
+        a = rng.uniform(0.45, 1.0)
+        return "cylinder", radius * np.array([np.cos(a), np.sin(a)])
+    ext = rng.uniform(0.45, 1.0, 3)
+    if kind == "slab":  # thin board: a table top or a panel
+        ext = np.array([rng.uniform(0.7, 1.0), rng.uniform(0.04, 0.08), rng.uniform(0.5, 0.9)])
+    return "box", radius * ext / np.linalg.norm(ext)
+
+
+def _half_height(kind: str, size: np.ndarray) -> float:
+    return float(size[0] if kind == "sphere" else size[1])
+
+
+@dataclass
+class _Placement:
+    """What object placement needs to know of the scene and camera."""
+
+    cam: np.ndarray  # [N, 4, 4] camera poses at the frame times
+    times: np.ndarray  # [N]
+    intrinsics: np.ndarray
+    size: tuple[int, int]  # (H, W)
+    depth_along: Callable[[int, float, float], float]  # frame, u, v -> scene depth (m)
+    bounds: np.ndarray | None  # [3] half extents of the room (None = unbounded)
+
+
+def _clear(motion, radius: float, place: _Placement) -> bool:
+    """True when the object stays clear of every camera centre (and inside the room)."""
+    ts = np.linspace(place.times[0], place.times[-1], 48)
+    centres = np.stack([motion.pose(t)[:3, 3] for t in ts])
+    if isinstance(motion, PushedMotion):  # moves with the camera: compare at equal times
+        cams = np.stack([c[:3, 3] for c in motion.camera.c2w(ts)])
+        dist = np.linalg.norm(centres - cams, axis=1).min()
+    else:
+        dist = np.linalg.norm(centres[:, None] - place.cam[None, :, :3, 3], axis=-1).min()
+    if dist < radius + _CLEARANCE:
+        return False
+    if place.bounds is not None and np.any(np.abs(centres) + radius > place.bounds + 1e-9):
+        return False
+    return True
+
+
+def _anchor(rng: np.random.Generator, place: _Placement, near: float, far: float):
+    """A point seen near the image centre of a random frame, at ``near..far`` of the scene
+    depth along that ray. Returns (point [3], distance to that camera)."""
+    h, w = place.size
+    k = int(rng.integers(len(place.times)))
+    u, v = rng.uniform(0.25, 0.75) * (w - 1), rng.uniform(0.3, 0.7) * (h - 1)
+    fx, fy, cx, cy = place.intrinsics
+    depth = rng.uniform(near, far) * place.depth_along(k, u, v)
+    ray = np.array([(u - cx) / fx, (v - cy) / fy, 1.0])
+    return place.cam[k, :3, :3] @ (ray * depth) + place.cam[k, :3, 3], depth
+
+
+def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: _Placement,
+                 floor_y: float | None, camera: CameraPath | None, slot: int,
+                 tries: int = 40) -> tuple[SceneObject, np.ndarray, float] | None:
+    """Draws one object of a role, retrying until it stays clear of the camera.
+
+    Returns (object, texture tile, tile size in metres) or None when no placement worked.
+    """
+    h, w = place.size
+    fx = place.intrinsics[0]
+    per_object = cfg.coverage / max(cfg.dynamic, 1)
+    for attempt in range(tries):
+        shrink = 0.85 ** (attempt // 10)
+        kind = str(rng.choice(["box", "sphere", "cylinder", "slab"]))
+        if role == "pushed":
+            kind = "box"
+        if role == "pushed":
+            cam0 = place.cam[0]
+            fwd = cam0[:3, 2] * np.array([1.0, 0.0, 1.0])
+            fwd /= max(np.linalg.norm(fwd), 1e-9)
+            size = np.array([0.45, 0.38, 0.35]) * shrink
+            centre = cam0[:3, 3] + fwd * (1.0 + rng.uniform(0.0, 0.4) + size[2])
+            if floor_y is not None:
+                centre[1] = floor_y - size[1]
+            else:
+                centre[1] = cam0[1, 3] + 0.9
+            rot = np.stack([np.cross([0.0, 1.0, 0.0], fwd), [0.0, 1.0, 0.0], fwd], axis=1)
+            prim_kind = "box"
+            motion = PushedMotion(make_pose(rot, centre), camera)
+        else:
+            if role == "dynamic":
+                point, dist = _anchor(rng, place, 0.35, 0.7)
+                radius_px = np.sqrt(per_object * h * w / np.pi)
+                radius = max(0.08, dist * radius_px / fx) * shrink
+            else:
+                point, dist = _anchor(rng, place, 0.3, 0.85)
+                radius = rng.uniform(0.25, 0.55) * shrink
+            prim_kind, size = _object_shape(rng, kind, radius)
+            if role == "dynamic":
+                rot = rotation(rng.standard_normal(3), rng.uniform(0, np.pi))
+            else:  # resting objects stand upright, turned about the vertical
+                rot = rotation(np.array([0.0, 1.0, 0.0]), rng.uniform(0, np.pi))
+                if floor_y is not None:
+                    point[1] = floor_y - _half_height(prim_kind, size)
+            pose0 = make_pose(rot, point)
+            if role == "static":
+                motion = FixedMotion(pose0)
+            elif role == "transient":
+                duration = max(place.times[-1] - place.times[0], 1e-3)
+                t0 = place.times[0] + rng.uniform(0.15, 0.55) * duration
+                t1 = t0 + rng.uniform(0.15, 0.3) * duration
+                ang = rng.uniform(0, 2 * np.pi)
+                shift = rng.uniform(0.3, 0.9) * np.array([np.cos(ang), 0.0, np.sin(ang)])
+                motion = TransientMotion(pose0, shift, np.array([0.0, 1.0, 0.0]),
+                                         rng.uniform(-0.8, 0.8), t0, t1)
+            else:
+                vmax = np.exp(rng.uniform(*np.log(cfg.object_speed)))
+                amp_total = rng.uniform(0.1, 0.3) * dist
+                direction = np.abs(rng.standard_normal(3)) * np.array([1.0, 0.4, 1.0])
+                amp = amp_total * direction / np.linalg.norm(direction)
+                freq = vmax / (2 * np.pi * amp_total) * rng.uniform(0.7, 1.3, 3)
+                omega = vmax / max(radius, 0.05) * rng.uniform(0.2, 0.8)
+                motion = IndependentMotion(pose0, amp, freq, rng.uniform(0, 2 * np.pi, 3),
+                                           rng.standard_normal(3), float(omega))
+        tile_m = rng.uniform(0.3, 0.8)
+        # Texture metres per radian around a cylinder: a whole number of tiles per turn
+        # makes the wrap seamless, and it stays so when the size is rescaled later.
+        arc = tile_m * max(1, round(2 * np.pi * size[0] / tile_m)) / (2 * np.pi)
+        prim = Primitive(prim_kind, size, slot, light=rng.standard_normal(3), arc=arc)
+        if not _clear(motion, prim.bound_radius, place):
+            continue
+        pattern = str(rng.choice(["noise", "checker", "tiles", "blobs", "bricks"]))
+        return SceneObject(prim, motion, role), make_tile(rng, pattern, cfg.texture_size), tile_m
+    return None
+
+
+def _coarse(cfg: SceneConfig, intrinsics: np.ndarray, rows: int = 24):
+    """Coarse image rays for calibration, and their intrinsics and pixel scale factor."""
+    scale = rows / cfg.height
+    cols = max(2, round(cfg.width * scale))
+    fx, fy, cx, cy = intrinsics
+    intr = np.array([fx * scale, fy * scale, (cx + 0.5) * scale - 0.5, (cy + 0.5) * scale - 0.5])
+    return Rays.image(rows, cols, intr), intr, 1.0 / scale
+
+
+def _mean_static_flow(layout: Primitive, path: CameraPath, times: np.ndarray,
+                      rays: Rays, intr: np.ndarray, to_full: float) -> float:
+    """Mean image motion (full-resolution px) of the layout between consecutive frames."""
+    scene = Scene(layout, [], None, intr, 0, 0, 1.0)
+    picks = np.unique(np.linspace(0, len(times) - 2, min(12, len(times) - 1)).round().astype(int))
+    c2w = path.c2w(times)
+    fx, fy, cx, cy = intr
+    flows = []
+    for k in picks:
+        hits, ids = scene.cast(rays, c2w[k], 0.0)
+        h, w = rays.grid
+        pix, z, base = transport(hits.t.view(h, w).numpy(), ids.view(h, w).numpy(),
+                                 c2w[k], c2w[k + 1], intr, np.broadcast_to(np.eye(4), (2, 4, 4)))
+        flows.append((pix - base).norm(dim=0).mean().item())
+    return float(np.mean(flows)) * to_full
+
+
+def build_scene(cfg: SceneConfig) -> tuple[Scene, CameraPath]:
+    """Builds the scene and camera path of a config (deterministic in ``cfg.seed``)."""
+    cfg.validate()
+    intr = cfg.camera_intrinsics()
+    layout, tiles, tile_m = _layout(cfg, _rng(cfg.seed, 0))
+    half = layout.size
+    floor_y = half[1]
+    margin = np.array([0.7, 0.0, 0.7])
+    lo = -half + margin + np.array([0.0, 0.6, 0.0])
+    hi = half - margin - np.array([0.0, 0.5, 0.0])
+    rng_cam = _rng(cfg.seed, 1)
+    eye_y = floor_y - rng_cam.uniform(1.3, 1.7)
+    target_y = floor_y - rng_cam.uniform(0.5, 1.0)
+    if cfg.motion in ("orbital", "spiral"):
+        target = np.array([rng_cam.uniform(-0.3, 0.3) * hi[0], target_y, rng_cam.uniform(-0.3, 0.3) * hi[2]])
+        room = min(hi[0] - abs(target[0]), hi[2] - abs(target[2]))
+        radius = min(rng_cam.uniform(1.8, 3.0), room)
+        ang = rng_cam.uniform(0, 2 * np.pi)
+        eye = np.array([target[0] + radius * np.sin(ang), eye_y, target[2] + radius * np.cos(ang)])
+    else:
+        eye = np.array([rng_cam.uniform(0.5 * lo[0], 0.5 * hi[0]), eye_y,
+                        rng_cam.uniform(0.5 * lo[2], 0.5 * hi[2])])
+        ang = rng_cam.uniform(0, 2 * np.pi)
+        dist = rng_cam.uniform(2.5, 4.0)
+        target = eye + dist * np.array([np.sin(ang), 0.0, np.cos(ang)])
+        target = np.clip(target, -half + 0.3, half - 0.3)
+        target[1] = target_y
+        if np.hypot(*(target - eye)[[0, 2]]) < 1.0:  # clipped into a corner: look across
+            target[[0, 2]] = -0.5 * eye[[0, 2]]
+    path = camera_path(cfg.motion, rng_cam, lo, hi, eye, target)
+    times = np.arange(cfg.frames) / cfg.fps
+    if cfg.frames > 1 and cfg.speed_px > 0:
+        target_px = cfg.speed_px * cfg.width / 512.0 * (0.1 if cfg.motion == "static" else 1.0)
+        rays, cintr, to_full = _coarse(cfg, intr)
+        for _ in range(3):  # image motion is close to linear in speed; iterate for the folds
+            measured = _mean_static_flow(layout, path, times, rays, cintr, to_full)
+            path.speed *= float(np.clip(target_px / max(measured, 1e-9), 0.1, 10.0))
+    elif cfg.speed_px == 0:
+        path.speed = 0.0
+    cam = path.c2w(times)
+
+    def depth_along(k: int, u: float, v: float) -> float:
+        ray = Rays.from_pixels(torch.tensor([[u], [v]]), intr)
+        return float(cast(ray, cam[k], intr, [layout], [np.eye(4)]).t[0])
+
+    place = _Placement(cam, times, intr, (cfg.height, cfg.width), depth_along, half)
+    objects = _draw_objects(cfg, place, floor_y, path, tiles, tile_m)
+    scene = Scene(layout, objects, TextureBank.build(tiles, tile_m), intr, cfg.height,
+                  cfg.width, cfg.texture_blur_px)
+    calibrate_coverage(scene, cfg, place)
+    return scene, path
+
+
+def _draw_objects(cfg: SceneConfig, place: _Placement, floor_y: float | None,
+                  camera: CameraPath | None, tiles: list, tile_m: list) -> list[SceneObject]:
+    """Draws all objects of a config; appends their textures to ``tiles``/``tile_m``."""
+    rng = _rng(cfg.seed, 2)
+    roles = (["pushed"] if cfg.pushed else []) + ["static"] * cfg.static_objects \
+        + ["transient"] * cfg.transient + ["dynamic"] * cfg.dynamic
+    objects = []
+    for role in roles:
+        made = _make_object(rng, role, cfg, place, floor_y, camera, len(tiles))
+        if made is None:
+            continue  # no room for it; reported through the object count in info
+        obj, tile, size = made
+        objects.append(obj)
+        tiles.append(tile)
+        tile_m.append(size)
+    return objects
+
+
+def dynamic_coverage(scene: Scene, place: _Placement, cfg: SceneConfig, samples: int = 8) -> float:
+    """Mean fraction of the image covered by the independently moving objects (coarse)."""
+    rays, intr, _ = _coarse(cfg, place.intrinsics, rows=32)
+    dyn = torch.tensor([k + 1 for k, o in enumerate(scene.objects) if o.role == "dynamic"])
+    if dyn.numel() == 0:
+        return 0.0
+    picks = np.unique(np.linspace(0, len(place.times) - 1, samples).round().astype(int))
+    fracs = [torch.isin(scene.cast(rays, place.cam[k], place.times[k], intr)[1], dyn)
+             .float().mean().item() for k in picks]
+    return float(np.mean(fracs))
+
+
+def calibrate_coverage(scene: Scene, cfg: SceneConfig, place: _Placement) -> None:
+    """Rescales the independently moving objects towards ``cfg.coverage`` (in place),
+    never closer to the camera than the keep-out distance."""
+    dyn = [o for o in scene.objects if o.role == "dynamic"]
+    for _ in range(2):
+        measured = dynamic_coverage(scene, place, cfg)
+        if not dyn or measured <= 0:
+            return
+        factor = float(np.clip(np.sqrt(cfg.coverage / measured), 0.5, 2.0))
+        for obj in dyn:
+            base = obj.prim.size.copy()
+            for f in (factor, np.sqrt(factor), 1.0):
+                obj.prim.size = base * f
+                if f <= 1.0 or _clear(obj.motion, obj.prim.bound_radius, place):
+                    break
