@@ -116,18 +116,23 @@ def test_final_cost_matches_scipy_least_squares():
     n = pb.poses.shape[0]
     sw = torch.sqrt(weights * cfg.weight_scale)
 
-    def residuals(x):
-        x = torch.from_numpy(x)
+    def residuals_t(x):
         xi = torch.cat([torch.zeros(1, 6, dtype=D), x[:6 * (n - 1)].reshape(n - 1, 6)])
         poses = se3_mul(se3_exp(xi), p0)
         disps = x[6 * (n - 1):].reshape(pb.disps.shape)
         proj = projective_transform(poses, disps, pb.intrinsics, pb.ii, pb.jj)
         r1 = ((targets - proj.coords) * sw).reshape(-1)
         r2 = (math.sqrt(cfg.prior_weight) * (disps - prior)).reshape(-1)
-        return torch.cat([r1, r2]).numpy()
+        return torch.cat([r1, r2])
+
+    def residuals(x):
+        return residuals_t(torch.from_numpy(x)).numpy()
+
+    def jacobian(x):
+        return torch.autograd.functional.jacobian(residuals_t, torch.from_numpy(x), vectorize=True).numpy()
 
     x0 = np.concatenate([np.zeros(6 * (n - 1)), d0.reshape(-1).numpy()])
-    sol = scipy.optimize.least_squares(residuals, x0, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    sol = scipy.optimize.least_squares(residuals, x0, jac=jacobian, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     theirs = float((sol.fun ** 2).sum())
     assert abs(ours - theirs) / theirs < 1e-8
 

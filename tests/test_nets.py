@@ -148,7 +148,7 @@ def test_corr_volume_and_feature_lookups_agree_including_borders():
     g = torch.Generator().manual_seed(4)
     coords = torch.rand(3, 8, 12, 2, generator=g) * torch.tensor([16.0, 12.0]) - 2.0
     a = lookup_corr_pyramid(build_corr_pyramid(f1, f2, 4), coords, 3)
-    b = lookup_corr_features(f1, pool_features(f2, 4), coords, 3)
+    b = lookup_corr_features(f1, pool_features(f2, 4), coords, 3, chunk=7)  # ragged chunks
     assert a.shape == b.shape == (3, 4 * 49, 8, 12)
     torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
     # Half-precision volumes (kept on GPUs) are sampled with float32 coordinates.

@@ -9,9 +9,16 @@ from wildpose.errors import InputError
 from wildpose.synth import PhotometricConfig, SceneConfig, generate
 from wildpose.synth.motion import CAMERA_MOTIONS
 
-torch.set_num_threads(2)
-
 H, W = 192, 256
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small images: one thread is as fast and does not fight the shared cores."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
 
 
 def _warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
@@ -142,9 +149,11 @@ def test_moved_mask_is_where_3d_points_moved(dyn):
         # only targets well inside one surface, where the nearest-pixel depth is reliable
         dj = dyn.depth[j]
         smooth = np.abs(cv2.dilate(dj, np.ones((3, 3))) - cv2.erode(dj, np.ones((3, 3)))) < 0.01 * dj
-        ok = ~occ & smooth[row, col] & (np.abs(tu - col) < 0.1) & (np.abs(tv - row) < 0.1)
-        # depth at the exact target: the nearest pixel is within 0.1 px, error second order
-        xj = ray(tu, tv, dj[row, col]) @ dyn.c2w[j][:3, :3].T + dyn.c2w[j][:3, 3]
+        ok = ~occ & smooth[row, col]
+        # depth at the exact target: inverse depth is linear in the image on a plane
+        inv = cv2.remap((1.0 / dj).astype(np.float32), tu.astype(np.float32),
+                        tv.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        xj = ray(tu, tv, 1.0 / inv) @ dyn.c2w[j][:3, :3].T + dyn.c2w[j][:3, 3]
         dist = np.linalg.norm(xj - xi, axis=-1)
         assert (ok & moved).sum() > 20 and (ok & ~moved).sum() > 1000
         assert np.mean(dist[ok & ~moved] < 0.01) > 0.98
@@ -204,12 +213,12 @@ def test_camera_motions(motion):
         assert np.allclose(rot, rot[0])
     if motion in ("lateral", "vertical", "orbital", "spiral"):  # target-locked
         axes = rot[:, :, 2]
-        # optical axes pass (nearly) through one common point
-        a = np.einsum("ij,njk->nik", np.eye(3), np.eye(3) - axes[:, :, None] * axes[:, None, :])
-        target = np.linalg.lstsq(a.reshape(-1, 3), np.einsum("nij,nj->ni", a, pos).reshape(-1),
-                                 rcond=None)[0]
+        # all optical axes pass through one point: least-squares point closest to all
+        proj = np.eye(3) - axes[:, :, None] * axes[:, None, :]
+        target = np.linalg.solve(proj.sum(0), np.einsum("nij,nj->i", proj, pos))
         off = np.linalg.norm(np.cross(target - pos, axes), axis=1)
         assert off.max() < 1e-6
+        assert step.min() > 0  # and the camera translates
 
 
 def test_coverage_control():

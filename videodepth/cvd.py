@@ -19,13 +19,14 @@ Losses (weights of :class:`CVDConfig`, as in MegaSaM):
 Two stages: per-frame log-scale and shift of the initial disparity (on a pixel subgrid,
 u fixed at its initial value), then per-pixel log disparity and u.
 
-Speed (the reason for the structure below): all pairs of one step size are shifted slices
-of the frame stack, so no per-pair index gathers happen in the loop; the per-pair terms are
-differentiated in closed form (they depend on the source pixel only, the target disparity
-being sampled without gradient and refreshed every few iterations, as in a Jacobi sweep;
-every pair is used in both directions, so each frame still receives the constraint);
-only the cheap per-frame priors go through autograd. Long videos are cut into overlapping
-windows, which bounds memory; the same code runs on CPU and GPU.
+Speed (the reason for the structure below): every loss is differentiated in closed form,
+so the loop builds no autograd graph. The pair terms depend on the source pixel only: the
+target disparity is sampled without gradient and refreshed every few iterations, as in a
+Jacobi sweep, and every pair is used in both directions, so each frame still receives the
+constraint. The pair geometry is precomputed once per window for the pixels with a valid
+flow only (overlaps of a fast-moving camera are sparse), leaving one gather and one
+scatter-add per iteration. Long videos are cut into overlapping windows, which bounds
+memory; the same code runs on CPU and GPU.
 
 Scale: the poses define the scale. The optimiser works in log disparity and its losses are
 relative, so it behaves the same whatever unit the poses are in; the initial disparity must
@@ -72,6 +73,10 @@ class CVDConfig:
             the motion probability to <= 0.5).
         min_rel_depth: a pair point counts only where its depth in camera j exceeds this
             fraction of its depth in camera i (DROID-SLAM's 0.2), i.e. it is in front.
+        gate_px, gate_rel: a flow vector is dropped when the starting geometry (initial
+            disparity and poses) reprojects its source pixel farther than
+            ``gate_px + gate_rel * |flow|`` pixels from its target (DIS passes the
+            forward-backward check on some wrong flows of large motions).
         edge_sigma: edge-aware normal weight ``exp(-|grad I| / edge_sigma)`` (I in [0, 1]).
         window, overlap: frames per optimisation window and frames shared by consecutive
             windows (memory grows with ``window``, not with the video length).
@@ -94,6 +99,8 @@ class CVDConfig:
     u_log_weight: float = 0.25
     u_init_max: float = 0.5
     min_rel_depth: float = 0.2
+    gate_px: float = 3.0
+    gate_rel: float = 0.1
     edge_sigma: float = 0.1
     window: int = 48
     overlap: int = 16
@@ -198,63 +205,105 @@ def _cosine_lr(opt: torch.optim.Optimizer, base: float, final_frac: float, it: i
 
 
 # ----------------------------------------------------------------------------- pair terms
-class _PairBlock:
-    """All directed pairs of one step size and direction on a pixel subgrid.
+class _PairTerms:
+    """The flow-pair losses of one window on a pixel subgrid, with closed-form gradients.
 
-    Frame k of ``src`` (a slice of the window's frames) looks at frame k of ``tgt``. For a
-    source pixel with ray r and disparity x, the point in camera j is ``a + t x`` with
-    ``a = R_ji r``; the terms below are closed-form in x, so the subgrid tensors are
-    precomputed once: ``A*, B*`` give the flow residual ``(A + B x) / z`` (pixels) and
-    ``C*`` its derivative numerator; ``z = a_z + t_z x`` (relative depth in camera j).
+    Only pixels with a valid flow and a non-zero static weight are kept (a flat list of E
+    elements over all pairs), so sparse overlaps cost little. For an element with source
+    ray r and disparity x, the point in camera j is ``a + t x`` (``a = R_ji r``); with the
+    flow target normalised as ``(nu, nv)``, the flow residual is ``(A + B x) / z`` pixels
+    per axis, ``z = a_z + t_z x`` being the point's depth in j relative to its depth in i.
+
+    Attributes:
+        src: ``[E]`` flat index into the ``[n, hs, ws]`` subgrid of the source pixel.
+        corner, fu, fv: ``[E]`` flat index into ``[n, h, w]`` of the top-left neighbour of the
+            flow target in the target frame, and the bilinear fractions.
+        Au, Bu, Av, Bv, az, tz, weight: ``[E]`` terms above; weight = static probability of
+            the source pixel (validity is implied by membership).
     """
 
-    def __init__(self, src: slice, tgt: slice, rel: Tensor, flow: Tensor, valid: Tensor,
-                 static: Tensor, K: Tensor, size: tuple[int, int], stride: int) -> None:
-        h, w = size
+    def __init__(self, step_flows: list[StepFlows], c2w: Tensor, K: Tensor, static: Tensor,
+                 y_gate: Tensor, stride: int, cfg: CVDConfig) -> None:
+        n, h, w = y_gate.shape
+        dev = c2w.device
         fx, fy, cx, cy = K.tolist()
-        self.src, self.tgt, self.stride = src, tgt, stride
-        dev = flow.device
-        v, u = torch.meshgrid(torch.arange(0, h, stride, dtype=torch.float32, device=dev),
-                              torch.arange(0, w, stride, dtype=torch.float32, device=dev),
-                              indexing="ij")
-        ray = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], -1)  # [hs, ws, 3]
-        R, t = rel[:, :3, :3], rel[:, :3, 3]
-        a = torch.einsum("pij,hwj->phwi", R, ray)  # [P, hs, ws, 3]
-        tu = u + flow[..., 0]
-        tv = v + flow[..., 1]
-        nu, nv = (tu - cx) / fx, (tv - cy) / fy
-        tx, ty, tz = (t[:, k, None, None] for k in range(3))
-        self.az = a[..., 2].contiguous()
-        self.tz = tz
-        self.Au = fx * (a[..., 0] - nu * self.az)
-        self.Bu = fx * (tx - nu * tz)
-        self.Av = fy * (a[..., 1] - nv * self.az)
-        self.Bv = fy * (ty - nv * tz)
-        self.Cu = self.Bu * self.az - self.Au * tz
-        self.Cv = self.Bv * self.az - self.Av * tz
-        self.weight = valid.float() * static
-        # Normalised sampling grid (align_corners=True: -1 / 1 are the outer pixel centres).
-        self.grid = torch.stack([2 * tu / (w - 1) - 1, 2 * tv / (h - 1) - 1], -1)
+        w2c = torch.linalg.inv(c2w)
+        rows = torch.arange(0, h, stride, device=dev)
+        cols = torch.arange(0, w, stride, device=dev)
+        self.shape = (n, len(rows), len(cols))
+        self.size, self.stride = (h, w), stride
+        st = static[:, ::stride, ::stride]
+        x_gate = torch.exp(y_gate[:, ::stride, ::stride])
+        parts: dict[str, list[Tensor]] = {}
+        for sf in step_flows:
+            s = sf.step
+            for f0, t0, flow, valid in ((0, s, sf.fwd, sf.fwd_valid), (s, 0, sf.bwd, sf.bwd_valid)):
+                m = n - s
+                flow = torch.from_numpy(flow[:, ::stride, ::stride]).to(dev)
+                keep = torch.from_numpy(valid[:, ::stride, ::stride]).to(dev) & (st[f0:f0 + m] > 0)
+                p, r, c = keep.nonzero(as_tuple=True)
+                rel = (w2c[t0:t0 + m] @ c2w[f0:f0 + m]).float()[p]  # [E, 4, 4] T_ji
+                u, v = cols[c].float(), rows[r].float()
+                ray = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], -1)
+                a = (rel[:, :3, :3] @ ray[:, :, None])[:, :, 0]
+                t = rel[:, :3, 3]
+                fl = flow[p, r, c]
+                tu, tv = u + fl[:, 0], v + fl[:, 1]
+                nu, nv = (tu - cx) / fx, (tv - cy) / fy
+                # Gate: a flow that the starting geometry misses by far is an outlier (DIS
+                # on textureless or barely overlapping frames passes the FB check wrongly).
+                pt = a + t * x_gate[f0 + p, r, c, None]
+                miss = torch.hypot(fx * (pt[:, 0] / pt[:, 2] - nu),
+                                   fy * (pt[:, 1] / pt[:, 2] - nv))
+                ok = (pt[:, 2] > cfg.min_rel_depth) & \
+                    (miss < cfg.gate_px + cfg.gate_rel * fl.norm(dim=1))
+                p, r, c, u, v, a, t, tu, tv, nu, nv = (q[ok] for q in (p, r, c, u, v, a, t, tu, tv, nu, nv))
+                u0 = tu.floor().clamp(0, w - 2)
+                v0 = tv.floor().clamp(0, h - 2)
+                for key, val in (
+                        ("src", ((f0 + p) * self.shape[1] + r) * self.shape[2] + c),
+                        ("corner", ((t0 + p) * h + v0.long()) * w + u0.long()),
+                        ("fu", tu - u0), ("fv", tv - v0),
+                        ("Au", fx * (a[:, 0] - nu * a[:, 2])), ("Bu", fx * (t[:, 0] - nu * t[:, 2])),
+                        ("Av", fy * (a[:, 1] - nv * a[:, 2])), ("Bv", fy * (t[:, 1] - nv * t[:, 2])),
+                        ("az", a[:, 2]), ("tz", t[:, 2]), ("weight", st[f0 + p, r, c])):
+                    parts.setdefault(key, []).append(val)
+        empty = torch.zeros(0, device=dev)
+        for key in ("src", "corner", "fu", "fv", "Au", "Bu", "Av", "Bv", "az", "tz", "weight"):
+            vals = parts.get(key, [])
+            setattr(self, key, torch.cat(vals) if vals else
+                    (empty.long() if key in ("src", "corner") else empty))
+        self.norm = max(float(self.weight.sum()), 1.0)
         self.log_dt = torch.zeros_like(self.az)
 
-    def refresh(self, y: Tensor) -> None:
-        """Re-sample log disparity of the target frames at the flow targets (no gradient)."""
-        self.log_dt = F.grid_sample(y[self.tgt, None], self.grid, mode="bilinear",
-                                    padding_mode="border", align_corners=True)[:, 0]
+    def __len__(self) -> int:
+        return int(self.src.numel())
 
-    def accumulate(self, y: Tensor, x: Tensor, u: Tensor, cfg: CVDConfig, g_y: Tensor,
-                   g_u: Tensor) -> tuple[float, float]:
-        """Add this block's gradients to ``g_y``, ``g_u`` (subgrid, [n, hs, ws]) in place.
+    def refresh(self, y_full: Tensor) -> None:
+        """Bilinear log disparity of the target frames at the flow targets (no gradient)."""
+        flat = y_full.reshape(-1)
+        w = self.size[1]
+        c, fu, fv = self.corner, self.fu, self.fv
+        top = flat[c] * (1 - fu) + flat[c + 1] * fu
+        bottom = flat[c + w] * (1 - fu) + flat[c + w + 1] * fu
+        self.log_dt = top * (1 - fv) + bottom * fv
+
+    def grads(self, y_grid: Tensor, u: Tensor, cfg: CVDConfig) -> tuple[Tensor, Tensor, dict]:
+        """Normalised pair loss and its gradients.
 
         Args:
-            y, x: ``[n, hs, ws]`` log disparity and disparity on the subgrid.
-            u: ``[n, hs, ws]`` uncertainty weight.
+            y_grid: ``[n, hs, ws]`` log disparity on the subgrid.
+            u: ``[n, hs, ws]`` uncertainty weight on the subgrid.
         Returns:
-            unnormalised (sum of weighted ratio residuals, sum of weighted flow residuals).
+            gradients w.r.t. ``y_grid`` and ``u`` (``[n, hs, ws]``) and the loss terms
+            (pairs: total; ratio, flow: means over the weighted elements).
         """
-        ys, xs, us = y[self.src], x[self.src], u[self.src]
+        y = y_grid.reshape(-1)
+        ys = y[self.src]
+        xs = torch.exp(ys)
+        us = u.reshape(-1)[self.src]
         z = self.az + self.tz * xs
-        w = self.weight * (z > cfg.min_rel_depth)
+        wgt = self.weight * (z > cfg.min_rel_depth)
         z = z.clamp_min(cfg.min_rel_depth)
         lr = ys - torch.log(z) - self.log_dt  # log of the disparity ratio d_ij / d_j
         e = torch.exp(lr.abs())
@@ -263,155 +312,180 @@ class _PairBlock:
         ru = (self.Au + self.Bu * xs) / z
         rv = (self.Av + self.Bv * xs) / z
         fl = torch.sqrt(ru * ru + rv * rv + 1e-8)
-        d_flow = xs * (ru * self.Cu + rv * self.Cv) / (fl * z * z)  # d flow / d y
-        c = cfg.u_log_weight
+        # d r / d x = (B a_z - A t_z) / z^2 per axis; times x for d / d y.
+        cu = self.Bu * self.az - self.Au * self.tz
+        cv = self.Bv * self.az - self.Av * self.tz
+        d_flow = xs * (ru * cu + rv * cv) / (fl * z * z)
         res = cfg.w_ratio * ratio + cfg.w_flow * fl
-        g_y[self.src] += (w * us * (cfg.w_ratio * d_ratio + cfg.w_flow * d_flow))
-        g_u[self.src] += w * (res - c * (cfg.w_ratio + cfg.w_flow) / us)
-        return float((w * ratio).sum()), float((w * fl).sum())
-
-
-class _PairTerms:
-    """The flow-pair losses of one window on a pixel subgrid, with closed-form gradients."""
-
-    def __init__(self, step_flows: list[StepFlows], c2w: Tensor, K: Tensor, static: Tensor,
-                 size: tuple[int, int], stride: int) -> None:
-        dev = c2w.device
-        w2c = torch.linalg.inv(c2w)
-        st = static[:, ::stride, ::stride]
-        self.stride = stride
-        self.blocks: list[_PairBlock] = []
-        for sf in step_flows:
-            s, n = sf.step, c2w.shape[0]
-            for src, tgt, flow, valid in ((slice(0, n - s), slice(s, n), sf.fwd, sf.fwd_valid),
-                                          (slice(s, n), slice(0, n - s), sf.bwd, sf.bwd_valid)):
-                rel = (w2c[tgt] @ c2w[src]).float()
-                fl = torch.from_numpy(flow[:, ::stride, ::stride]).to(dev)
-                va = torch.from_numpy(valid[:, ::stride, ::stride]).to(dev)
-                self.blocks.append(_PairBlock(src, tgt, rel, fl, va, st[src], K, size, stride))
-        self.norm = max(sum(float(b.weight.sum()) for b in self.blocks), 1.0)
-
-    def refresh(self, y_full: Tensor) -> None:
-        for b in self.blocks:
-            b.refresh(y_full)
-
-    def grads(self, y_full: Tensor, u: Tensor, cfg: CVDConfig) -> tuple[Tensor, Tensor, dict]:
-        """Normalised pair loss gradients w.r.t. log disparity (full grid) and u (subgrid)."""
-        s = self.stride
-        y = y_full[:, ::s, ::s]
-        x = torch.exp(y)
-        g_y = torch.zeros_like(y)
-        g_u = torch.zeros_like(u)
-        tot_r = tot_f = 0.0
-        for b in self.blocks:
-            r, f = b.accumulate(y, x, u, cfg, g_y, g_u)
-            tot_r, tot_f = tot_r + r, tot_f + f
-        g_full = torch.zeros_like(y_full)
-        g_full[:, ::s, ::s] = g_y / self.norm
-        return g_full, g_u / self.norm, {"ratio": tot_r / self.norm, "flow": tot_f / self.norm}
+        wsum = cfg.w_ratio + cfg.w_flow
+        g_y = torch.zeros_like(y).index_add_(
+            0, self.src, wgt * us * (cfg.w_ratio * d_ratio + cfg.w_flow * d_flow))
+        g_u = torch.zeros_like(y).index_add_(
+            0, self.src, wgt * (res - cfg.u_log_weight * wsum / us))
+        loss = (wgt * (us * res - cfg.u_log_weight * wsum * torch.log(us))).sum() / self.norm
+        terms = {"pairs": float(loss), "ratio": float((wgt * ratio).sum()) / self.norm,
+                 "flow": float((wgt * fl).sum()) / self.norm}
+        return g_y.view(self.shape) / self.norm, g_u.view(self.shape) / self.norm, terms
 
 
 # ----------------------------------------------------------------------------- priors
-def _normals(y: Tensor, rays: Tensor) -> Tensor:
-    # Unit normals [n, h-1, w-1, 3] of the points rays / exp(y), forward differences.
-    pts = rays * torch.exp(-y)[..., None]
-    du = pts[:, :-1, 1:] - pts[:, :-1, :-1]
-    dv = pts[:, 1:, :-1] - pts[:, :-1, :-1]
-    return F.normalize(torch.cross(du, dv, dim=-1), dim=-1, eps=1e-12)
+def _forward_diff(x: Tensor, dim: int) -> Tensor:
+    # x(p + e_dim) - x(p), zero on the last slice; same shape as x.
+    out = torch.zeros_like(x)
+    n = x.shape[dim]
+    out.narrow(dim, 0, n - 1).copy_(x.narrow(dim, 1, n - 1) - x.narrow(dim, 0, n - 1))
+    return out
+
+
+def _forward_diff_adjoint(g: Tensor, dim: int, out: Tensor) -> None:
+    # out += D^T g for D = _forward_diff(., dim).
+    n = g.shape[dim]
+    gk = g.narrow(dim, 0, n - 1)
+    out.narrow(dim, 1, n - 1).add_(gk)
+    out.narrow(dim, 0, n - 1).sub_(gk)
 
 
 class _Priors:
-    """Scale-invariant, gradient and normal losses of log disparity against the init."""
+    """Scale-invariant, gradient and normal losses of log disparity y against the init y0.
+
+    All three have closed-form gradients (no autograd, no per-iteration graph):
+    - si: per-frame variance of ``g = y - y0`` (invariant to a per-frame scale);
+    - grad: ``mean |g_k(p + e) - g_k(p)|`` along u and v of the subsampled ``g_k = g[::k, ::k]``
+      for k in (1, 2, 4, 8), averaged;
+    - normal: ``alpha * (1 - n . n0)``. For a pinhole camera the normal of the surface
+      ``D(u, v) r(u, v)`` is parallel to ``(fx y_u, fy y_v, 1 - (u - cx) y_u - (v - cy) y_v)``
+      with ``y = -log D`` (forward differences), so it needs only two finite differences;
+      alpha = ``exp(-|grad I| / edge_sigma)`` keeps image edges free to crease.
+    """
+
+    SCALES = (1, 2, 4, 8)
 
     def __init__(self, y0: Tensor, gray: Tensor, K: Tensor, cfg: CVDConfig) -> None:
         n, h, w = y0.shape
         fx, fy, cx, cy = K.tolist()
-        v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=y0.device),
-                              torch.arange(w, dtype=torch.float32, device=y0.device), indexing="ij")
-        self.rays = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], -1)
+        dev = y0.device
+        self.fx, self.fy = fx, fy
+        self.au = (torch.arange(w, dtype=torch.float32, device=dev) - cx)[None, None, :]
+        self.av = (torch.arange(h, dtype=torch.float32, device=dev) - cy)[None, :, None]
         self.y0 = y0
-        self.n0 = _normals(y0, self.rays)
-        gu = (gray[:, :-1, 1:] - gray[:, :-1, :-1]).abs()
-        gv = (gray[:, 1:, :-1] - gray[:, :-1, :-1]).abs()
-        self.alpha = torch.exp(-(gu + gv) / cfg.edge_sigma)
+        self.n0 = self._normals(y0)[0]
+        edges = _forward_diff(gray, 2).abs() + _forward_diff(gray, 1).abs()
+        alpha = torch.exp(-edges / cfg.edge_sigma)
+        alpha[:, -1, :] = 0  # no forward difference on the last row / column
+        alpha[:, :, -1] = 0
+        self.alpha = alpha
         self.cfg = cfg
 
-    def __call__(self, y: Tensor) -> tuple[Tensor, dict]:
+    def _normals(self, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        # Unit normals [3, n, h, w], un-normalised vector m and its norm.
+        yu, yv = _forward_diff(y, 2), _forward_diff(y, 1)
+        m = torch.stack([self.fx * yu, self.fy * yv, 1 - self.au * yu - self.av * yv])
+        norm = m.norm(dim=0).clamp_min(1e-9)
+        return m / norm, m, norm
+
+    def grads(self, y: Tensor) -> tuple[Tensor, Tensor, dict]:
+        """Weighted prior loss and its gradient w.r.t. ``y`` ``[n, h, w]``."""
         cfg = self.cfg
+        n, h, w = y.shape
+        count = float(n * h * w)
         g = y - self.y0
-        si = (g.pow(2).mean((1, 2)) - g.mean((1, 2)).pow(2)).mean()
-        grad = 0.0
-        for k in (1, 2, 4, 8):
-            gk = g[:, ::k, ::k]
-            grad = grad + (gk[:, :, 1:] - gk[:, :, :-1]).abs().mean() + \
-                (gk[:, 1:] - gk[:, :-1]).abs().mean()
-        grad = grad / 4
-        cos = (_normals(y, self.rays) * self.n0).sum(-1)
-        normal = (self.alpha * (1 - cos)).mean()
-        loss = cfg.w_si * si + cfg.w_grad * grad + cfg.w_normal * normal
-        return loss, {"si": float(si), "grad": float(grad), "normal": float(normal)}
+        grad = torch.zeros_like(y)
+        # Scale invariant: mean over frames of var(g).
+        gc = g - g.mean((1, 2), keepdim=True)
+        si = gc.pow(2).mean()
+        grad.add_(gc, alpha=2 * cfg.w_si / count)
+        # Multi-scale gradient matching on the subgrids g[::k, ::k] (cost ~ 1/k^2).
+        gm = 0.0
+        for k in self.SCALES:
+            gk = g[:, ::k, ::k].contiguous()
+            acc = torch.zeros_like(gk)
+            scale = cfg.w_grad / (len(self.SCALES) * gk.numel())
+            for dim in (1, 2):
+                dk = _forward_diff(gk, dim)
+                gm += float(dk.abs().sum()) / gk.numel()
+                _forward_diff_adjoint(torch.sign(dk) * scale, dim, acc)
+            grad[:, ::k, ::k] += acc
+        gm /= len(self.SCALES)
+        # Normals: d(1 - n.n0)/dm = -(n0 - (n.n0) n) / |m|.
+        nrm, _, norm = self._normals(y)
+        cos = (nrm * self.n0).sum(0)
+        normal = float((self.alpha * (1 - cos)).sum()) / count
+        dm = -(self.n0 - cos * nrm) / norm * (self.alpha * cfg.w_normal / count)
+        g_yu = self.fx * dm[0] - self.au * dm[2]
+        g_yv = self.fy * dm[1] - self.av * dm[2]
+        _forward_diff_adjoint(g_yu, 2, grad)
+        _forward_diff_adjoint(g_yv, 1, grad)
+        loss = cfg.w_si * float(si) + cfg.w_grad * gm + cfg.w_normal * normal
+        return torch.tensor(loss), grad, {"si": float(si), "grad": gm, "normal": normal}
 
 
 # ----------------------------------------------------------------------------- one window
+def _adam_step(opt: torch.optim.Optimizer, params: list[Tensor], grads: list[Tensor]) -> None:
+    for p, g in zip(params, grads):
+        p.grad = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)  # MegaSaM zeroes NaNs
+    opt.step()
+
+
 def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Tensor,
                      y_start: Tensor, static: Tensor, gray: Tensor, cfg: CVDConfig,
                      tick: Callable[[int], None]) -> tuple[Tensor, Tensor, dict]:
     """Both stages on one window; returns log disparity, u (both [n, h, w]) and losses."""
-    n, h, w = y0.shape
-    priors = _Priors(y0, gray, K, cfg)
+    n = y0.shape[0]
     u0 = static.clamp(max=cfg.u_init_max).clamp(1e-3, 1.0)
     stats: dict = {}
 
-    # Stage 1: per-frame log-scale a and shift b (in units of the frame's median disparity).
+    # Stage 1, on the pixel subgrid [::st, ::st] (its intrinsics are K / st):
+    # y = log(exp(a) * base + b * med), per-frame log-scale a and shift b (in units of the
+    # frame's median disparity), u fixed at u0.
     st = cfg.stage1_stride
-    pairs = _PairTerms(step_flows, c2w, K, static, (h, w), st)
-    base = torch.exp(y_start)
-    med = base.flatten(1).median(1).values[:, None, None]
-    a = torch.zeros(n, 1, 1, device=y0.device, requires_grad=True)
-    b = torch.zeros(n, 1, 1, device=y0.device, requires_grad=True)
-    opt = torch.optim.Adam([a, b], lr=cfg.stage1_lr)
-    u1 = u0[:, ::st, ::st]
+    pairs = _PairTerms(step_flows, c2w, K, static, y_start, st, cfg)
+    stats["stage1_elements"] = len(pairs)
+    sub = (slice(None), slice(None, None, st), slice(None, None, st))
+    priors = _Priors(y0[sub].contiguous(), gray[sub].contiguous(), K / st, cfg)
+    base_full = torch.exp(y_start)
+    base = base_full[sub].contiguous()
+    med = base_full.flatten(1).median(1).values[:, None, None]
+    ab = torch.zeros(2, n, 1, 1, device=y0.device)
+    opt = torch.optim.Adam([ab], lr=cfg.stage1_lr)
+    u1 = u0[sub].contiguous()
+
+    def affine(b: Tensor) -> Tensor:
+        return torch.log((torch.exp(ab[0]) * b + ab[1] * med).clamp_min(1e-6 * med))
+
     for it in range(cfg.stage1_iters):
         _cosine_lr(opt, cfg.stage1_lr, cfg.lr_final, it, cfg.stage1_iters)
-        y = torch.log((torch.exp(a) * base + b * med).clamp_min(1e-6 * med))
         if it % cfg.target_refresh == 0:
-            pairs.refresh(y.detach())
-        g_y, _, terms = pairs.grads(y.detach(), u1, cfg)
-        prior, pterms = priors(y)
-        opt.zero_grad()
-        torch.autograd.backward([prior, y], [None, g_y])
-        for p in (a, b):
-            torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
-        opt.step()
+            pairs.refresh(affine(base_full))
+        y = affine(base)
+        g_pair, _, _ = pairs.grads(y, u1, cfg)
+        _, g_prior, _ = priors.grads(y)
+        g_y = (g_pair + g_prior) * torch.exp(-y)  # chain rule through y = log(disparity)
+        g_ab = torch.stack([(g_y * torch.exp(ab[0]) * base).sum((1, 2), keepdim=True),
+                            (g_y * med).sum((1, 2), keepdim=True)])
+        _adam_step(opt, [ab], [g_ab])
         tick(1)
-    with torch.no_grad():
-        y_init = torch.log((torch.exp(a) * base + b * med).clamp_min(1e-6 * med))
+    y_init = affine(base_full)
     del pairs
 
     # Stage 2: per-pixel log disparity and u.
-    pairs = _PairTerms(step_flows, c2w, K, static, (h, w), 1)
-    y = y_init.clone().requires_grad_(True)
-    u = u0.clone().requires_grad_(True)
+    priors = _Priors(y0, gray, K, cfg)
+    pairs = _PairTerms(step_flows, c2w, K, static, y_init, 1, cfg)
+    stats["stage2_elements"] = len(pairs)
+    y, u = y_init.clone(), u0.clone()
     opt = torch.optim.Adam([y, u], lr=cfg.stage2_lr)
-    terms, pterms = {}, {}
+    terms: dict = {}
     for it in range(cfg.stage2_iters):
         _cosine_lr(opt, cfg.stage2_lr, cfg.lr_final, it, cfg.stage2_iters)
         if it % cfg.target_refresh == 0:
-            pairs.refresh(y.detach())
-        g_y, g_u, terms = pairs.grads(y.detach(), u.detach(), cfg)
-        prior, pterms = priors(y)
-        opt.zero_grad()
-        prior.backward()
-        y.grad += g_y
-        u.grad = g_u
-        for p in (y, u):
-            torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
-        opt.step()
-        with torch.no_grad():
-            u.clamp_(1e-3, 1.0)
+            pairs.refresh(y)
+        g_pair, g_u, terms = pairs.grads(y, u, cfg)
+        _, g_prior, pterms = priors.grads(y)
+        terms.update(pterms)
+        _adam_step(opt, [y, u], [g_pair + g_prior, g_u])
+        u.clamp_(1e-3, 1.0)
         tick(1)
-    stats.update({f"loss_{k}": v for k, v in {**terms, **pterms}.items()})
-    return y.detach(), u.detach(), stats
+    stats.update({f"loss_{k}": v for k, v in terms.items()})
+    return y, u, stats
 
 
 def _windows(n: int, size: int, overlap: int) -> list[tuple[int, int]]:
@@ -424,6 +498,7 @@ def _windows(n: int, size: int, overlap: int) -> list[tuple[int, int]]:
 
 
 # ----------------------------------------------------------------------------- public API
+@torch.no_grad()
 def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
                    config: CVDConfig | None = None, flow_provider: FlowProvider | None = None,
                    progress: Callable[[int], None] | None = None) -> CVDResult:

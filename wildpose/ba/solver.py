@@ -68,7 +68,9 @@ def _check(name: str, t: Tensor, shape: tuple, ref: Tensor, finite: bool = True)
         raise InputError(f"bundle_adjust: `{name}` is on {t.device}, `poses` on {ref.device}")
     if t.is_floating_point() and t.dtype != ref.dtype:
         raise InputError(f"bundle_adjust: `{name}` is {t.dtype}, `poses` is {ref.dtype}")
-    if finite and t.is_floating_point() and not torch.isfinite(t).all():
+    # One reduction instead of an elementwise isfinite pass: NaN or inf anywhere makes the
+    # sum non-finite (finite data cannot overflow float32 here).
+    if finite and t.is_floating_point() and not torch.isfinite(t.sum()):
         raise InputError(f"bundle_adjust: `{name}` contains NaN or inf")
 
 
@@ -141,7 +143,8 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
                        prior_mask, motion_only, cfg: BAConfig):
     n, h, w = disps.shape
     hw = h * w
-    dev = poses.device
+    ne = ii.shape[0]
+    dev, dt = poses.device, poses.dtype
 
     # Free pose variables: poses at or after t0 that some edge touches.
     touched = torch.zeros(n, dtype=torch.bool, device=dev)
@@ -155,76 +158,83 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
 
     proj = projective_transform(poses, disps, intrinsics, ii, jj, jacobians=True,
                                 min_depth=cfg.min_depth)
-    r = (targets - proj.coords).reshape(-1, hw, 2)
+    r = targets - proj.coords  # [E, h, w, 2]
     wt = weights * proj.valid[..., None] * cfg.weight_scale
-    wt = (wt * robust_weights(r.reshape(wt.shape), cfg.robust, cfg.robust_scale)).reshape(-1, hw, 2)
-    Ji = proj.Ji.reshape(-1, hw, 2, 6)
-    Jj = proj.Jj.reshape(-1, hw, 2, 6)
-    Jd = proj.Jd.reshape(-1, hw, 2)
+    if cfg.robust != "none":
+        wt = wt * robust_weights(r, cfg.robust, cfg.robust_scale)
+    r, wt = r.reshape(ne, hw * 2, 1), wt.reshape(ne, hw * 2, 1)
+    Jj = proj.Jj.reshape(ne, hw * 2, 6)
+    Jd = proj.Jd.reshape(ne, hw * 2, 1)
+    adj = proj.adj  # Ji = -Jj adj, so every i-block follows from the j-block per edge.
+    adjT = adj.transpose(1, 2)
 
-    # Pose-pose blocks per edge, [E, 12, 12], and the pose gradient per edge, [E, 12].
-    J = torch.cat([Ji, Jj], dim=-1).reshape(-1, hw * 2, 12)
-    Jw = J * wt.reshape(-1, hw * 2, 1)
-    He = Jw.transpose(1, 2) @ J
-    ve = (Jw * r.reshape(-1, hw * 2, 1)).sum(1)
+    wJj = Jj * wt
+    Hjj = wJj.transpose(1, 2) @ Jj  # [E, 6, 6]
+    vj = (wJj.transpose(1, 2) @ r)[..., 0]  # [E, 6]
+    Hij = -adjT @ Hjj
+    Hii = -Hij @ adj
+    vi = -(adjT @ vj[..., None])[..., 0]
 
     pi, pj = pvar[ii], pvar[jj]
-    keep = [(pi, pi, He[:, :6, :6]), (pi, pj, He[:, :6, 6:]), (pj, pi, He[:, 6:, :6]),
-            (pj, pj, He[:, 6:, 6:])]
-    rows = torch.cat([k[0] for k in keep])
-    cols = torch.cat([k[1] for k in keep])
-    blocks = torch.cat([k[2] for k in keep])
-    vidx = torch.cat([pi, pj])
-    vvec = torch.cat([ve[:, :6], ve[:, 6:]])
+    rows = [pi, pi, pj, pj]
+    cols = [pi, pj, pi, pj]
+    blocks = [Hii, Hij, Hij.transpose(1, 2), Hjj]
+    vidx = [pi, pj]
+    vvec = [vi, vj]
 
     if not motion_only:
         # Disparity variables: frames that are the source of an edge.
         dframes, dvar = torch.unique(ii, return_inverse=True)
         num_d = dframes.numel()
-        wJd = wt * Jd
-        C = torch.zeros(num_d, hw, dtype=disps.dtype, device=dev).index_add(
-            0, dvar, (wJd * Jd).sum(-1))
-        g = torch.zeros(num_d, hw, dtype=disps.dtype, device=dev).index_add(
-            0, dvar, (wJd * r).sum(-1))
-        C = C + eta[dframes].reshape(num_d, hw)
-        if prior is not None:
-            a = cfg.prior_weight * prior_mask[dframes].reshape(num_d, hw).to(disps.dtype)
-            C = C + a
-            g = g + a * (prior[dframes] - disps[dframes]).reshape(num_d, hw)
-        Q = 1.0 / C
-
-        # Pose-disparity coupling, grouped per disparity frame: slot 0 is the frame's own
-        # pose (summed over its out-edges), slot 1 + s the target pose of its s-th edge.
-        Bi = (Ji * wJd[..., None]).sum(2)  # [E, hw, 6]
-        Bj = (Jj * wJd[..., None]).sum(2)
+        # Each edge gets a slot among its source frame's out-edges, so per-frame sums are
+        # dense writes plus a sum over slots (much faster than index_add on CPU).
         order = torch.argsort(dvar, stable=True)
         counts = torch.bincount(dvar, minlength=num_d)
         starts = torch.cumsum(counts, 0) - counts
         slot = torch.empty_like(dvar)
-        slot[order] = torch.arange(dvar.numel(), device=dev) - starts[dvar[order]]
+        slot[order] = torch.arange(ne, device=dev) - starts[dvar[order]]
         L = int(counts.max()) + 1
-        B = torch.zeros(num_d * L, hw, 6, dtype=disps.dtype, device=dev)
-        B = B.index_add(0, dvar * L, Bi).index_add(0, dvar * L + 1 + slot, Bj)
-        bpose = torch.full((num_d * L,), -1, dtype=torch.long, device=dev)
-        bpose[dvar * L] = pvar[ii]
-        bpose[dvar * L + 1 + slot] = pvar[jj]
-        B = B * (bpose >= 0)[:, None, None]
-        B = B.reshape(num_d, L, hw, 6)
+
+        def sum_per_frame(x):  # [E, ...] -> [D, ...]
+            out = x.new_zeros((num_d, L - 1) + x.shape[1:])
+            out[dvar, slot] = x
+            return out.sum(1)
+
+        wJd = wt * Jd  # [E, 2hw, 1]
+        C = sum_per_frame((wJd * Jd).reshape(ne, hw, 2).sum(-1))
+        g = sum_per_frame((wJd * r).reshape(ne, hw, 2).sum(-1))
+        C = C + eta[dframes].reshape(num_d, hw)
+        if prior is not None:
+            a = cfg.prior_weight * prior_mask[dframes].reshape(num_d, hw).to(dt)
+            C = C + a
+            g = g + a * (prior[dframes] - disps[dframes]).reshape(num_d, hw)
+        Q = 1.0 / C
+
+        # Pose-disparity coupling per disparity frame, laid out [D, hw, L, 6]: slot 0 is
+        # the frame's own pose (summed over its out-edges), slot 1 + s the target pose of
+        # its s-th out-edge.
+        Bj = (Jj * wJd).reshape(ne, hw, 2, 6).sum(2)  # [E, hw, 6]
+        Bi = -torch.bmm(Bj, adj)
+        B = torch.zeros(num_d, hw, L, 6, dtype=dt, device=dev)
+        B[dvar, :, slot + 1] = Bj
+        B[:, :, 0] = sum_per_frame(Bi)
+        bpose = torch.full((num_d, L), -1, dtype=torch.long, device=dev)
+        bpose[:, 0] = pvar[dframes]
+        bpose[dvar, slot + 1] = pvar[jj]
+        B = B * (bpose >= 0)[:, None, :, None]
+        Bf = B.reshape(num_d, hw, L * 6)
 
         # Schur complement: subtract B Q B^T per disparity frame, all slot pairs at once.
-        Bf = B.permute(0, 2, 1, 3).reshape(num_d, hw, L * 6)
         S = (Bf * Q[..., None]).transpose(1, 2) @ Bf  # [D, 6L, 6L]
-        S = S.reshape(num_d, L, 6, L, 6).permute(0, 1, 3, 2, 4).reshape(-1, 6, 6)
-        bp = bpose.reshape(num_d, L)
-        srows = bp[:, :, None].expand(-1, L, L).reshape(-1)
-        scols = bp[:, None, :].expand(-1, L, L).reshape(-1)
-        BQg = torch.einsum("dlpc,dp->dlc", B, Q * g).reshape(-1, 6)
-        rows = torch.cat([rows, srows])
-        cols = torch.cat([cols, scols])
-        blocks = torch.cat([blocks, -S])
-        vidx = torch.cat([vidx, bpose])
-        vvec = torch.cat([vvec, -BQg])
+        S = S.reshape(num_d, L, 6, L, 6).transpose(2, 3).reshape(-1, 6, 6)
+        rows.append(bpose[:, :, None].expand(-1, L, L).reshape(-1))
+        cols.append(bpose[:, None, :].expand(-1, L, L).reshape(-1))
+        blocks.append(-S)
+        vidx.append(bpose.reshape(-1))
+        vvec.append(-(Bf.transpose(1, 2) @ (Q * g)[..., None]).reshape(-1, 6))
 
+    rows, cols, blocks = torch.cat(rows), torch.cat(cols), torch.cat(blocks)
+    vidx, vvec = torch.cat(vidx), torch.cat(vvec)
     ok = (rows >= 0) & (cols >= 0)
     rows, cols, blocks = rows[ok], cols[ok], blocks[ok]
     okv = vidx >= 0
@@ -249,7 +259,7 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
         return new_poses, disps
 
     # Back-substitution: dz = Q (g - B^T dx) per disparity frame.
-    dxp = torch.cat([dx, dx.new_zeros(1, 6)])[bp]  # padding / fixed poses -> zero update
-    dz = Q * (g - torch.einsum("dlpc,dlc->dp", B, dxp))
+    dxp = torch.cat([dx, dx.new_zeros(1, 6)])[bpose]  # [D, L, 6]; fixed poses -> zero
+    dz = Q * (g - (Bf @ dxp.reshape(num_d, L * 6, 1))[..., 0])
     new_d = (disps[dframes] + dz.reshape(num_d, h, w)).clamp(min=cfg.min_disp)
     return new_poses, disps.index_copy(0, dframes, new_d)

@@ -59,9 +59,10 @@ class LearnedFrontendConfig:
     amp_dtype: str = "bfloat16"
     """"bfloat16" or "float16"."""
     corr: str = "volume"
-    """"volume": DROID's precomputed correlation pyramid per edge (fast, ~50 MB per edge at
-    384x512 in float32); "features": evaluated from features at every lookup (no per-edge
-    memory; for long videos or small machines). Both give the same values."""
+    """"volume": DROID's precomputed correlation pyramid per edge (~50 MB per edge at
+    384x512 in float32, half that on CUDA with amp); "features": evaluated from features at
+    every lookup (no per-edge memory, several times slower lookups on a CPU; for many edges
+    on a small machine). Both give the same values."""
     edge_chunk: int = 8
     """Edges per batch of the pair decoder + mask head (bounds peak memory)."""
     motion_clamp: float = 64.0
@@ -276,14 +277,15 @@ def learned_frontend(backbone: MASt3RBackbone, net: WildPoseNet, device: str | t
 def build_learned_frontend(weights: str | Path, backbone: str | Path,
                            device: str | torch.device = "cpu",
                            config: LearnedFrontendConfig | None = None,
-                           allow_partial: bool = False
+                           allow_partial: bool = False, allow_pickle: bool = False
                            ) -> tuple[LearnedUpdateOperator, LearnedMotionMasker]:
     """Operator and masker from checkpoint files: ``weights`` (``wildpose_v0.pth`` or one
     written by :func:`wildpose.nets.save_checkpoint`) and ``backbone``
     (``MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth``). Loads are strict unless
-    ``allow_partial`` (see :mod:`wildpose.nets.checkpoint`)."""
-    bb = load_mast3r_backbone(backbone, allow_partial=allow_partial)
-    net = load_wildpose_net(weights, allow_partial=allow_partial)
+    ``allow_partial``; ``allow_pickle`` permits full unpickling of files that are not plain
+    weights (only for trusted files; see :mod:`wildpose.nets.checkpoint`)."""
+    bb = load_mast3r_backbone(backbone, allow_partial=allow_partial, allow_pickle=allow_pickle)
+    net = load_wildpose_net(weights, allow_partial=allow_partial, allow_pickle=allow_pickle)
     return learned_frontend(bb, net, device, config)
 
 

@@ -59,15 +59,23 @@ class Projection(NamedTuple):
 
     coords: [E, h, w, 2] pixel coordinates in frame j of the pixels of frame i.
     valid:  [E, h, w] bool, the point lies in front of camera j (see ``min_depth``).
-    Ji, Jj: [E, h, w, 2, 6] d coords / d xi for left perturbations of the poses of i and j.
+    Jj:     [E, h, w, 2, 6] d coords / d xi_j for the left perturbation of pose j.
     Jd:     [E, h, w, 2] d coords / d disparity of the pixel in frame i.
+    adj:    [E, 6, 6] adjoint of G_ij = G_j G_i^-1. The Jacobian for pose i is
+            ``Ji = -Jj @ adj`` (property :attr:`Ji`); BA uses the identity blockwise instead
+            of forming Ji per pixel.
     """
 
     coords: Tensor
     valid: Tensor
-    Ji: Tensor | None = None
     Jj: Tensor | None = None
     Jd: Tensor | None = None
+    adj: Tensor | None = None
+
+    @property
+    def Ji(self) -> Tensor:
+        """[E, h, w, 2, 6] d coords / d xi_i for the left perturbation of pose i."""
+        return -self.Jj @ self.adj[:, None, None]
 
 
 def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
@@ -87,12 +95,16 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
     Returns:
         :class:`Projection`.
     """
+    e = ii.shape[0]
+    h, w = disps.shape[-2:]
     Gij = se3_mul(poses[jj], se3_inv(poses[ii]))  # [E, 7]
     K = intrinsics if intrinsics.dim() == 1 else intrinsics[ii]
     X = backproject(disps[ii], K)  # [E, h, w, 4]
-    R = quat_to_matrix(Gij[:, 3:7])[:, None, None]  # [E, 1, 1, 3, 3]
+    R = quat_to_matrix(Gij[:, 3:7])
+    # One batched matmul per edge rather than a 3x3 product per pixel.
+    Xj = torch.bmm(X[..., :3].reshape(e, h * w, 3), R.transpose(1, 2)).reshape(e, h, w, 3)
     t = Gij[:, None, None, :3]  # [E, 1, 1, 3]
-    Xj = (R @ X[..., :3, None])[..., 0] + t * X[..., 3:4]
+    Xj = Xj + t * X[..., 3:4]
     Kj = intrinsics if intrinsics.dim() == 1 else intrinsics[jj]
     coords = project(Xj, Kj)
     valid = Xj[..., 2] > min_depth
@@ -102,17 +114,17 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
     fx, fy, _, _ = _split_intrinsics(Kj)
     z = Xj[..., 2]
     z = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
-    x, y, dz = Xj[..., 0] / z, Xj[..., 1] / z, X[..., 3] / z
+    iz = 1.0 / z
+    x, y, dz = Xj[..., 0] * iz, Xj[..., 1] * iz, X[..., 3] * iz
     o = torch.zeros_like(x)
-    # d coords / d xi_j for X_j <- exp(xi_j) X_j, xi = (rho, phi).
-    Ju = torch.stack([fx * dz, o, -fx * x * dz, -fx * x * y, fx * (1 + x * x), -fx * y], -1)
-    Jv = torch.stack([o, fy * dz, -fy * y * dz, -fy * (1 + y * y), fy * x * y, fy * x], -1)
-    Jj = torch.stack([Ju, Jv], dim=-2)  # [E, h, w, 2, 6]
-    # G_i <- exp(xi_i) G_i moves X_j by exp(-Ad(Gij) xi_i).
-    Ji = -Jj @ se3_adjoint(Gij)[:, None, None]
+    fxx, fyy = fx * x, fy * y
+    # d coords / d xi_j for X_j <- exp(xi_j) X_j, xi = (rho, phi); rows u then v.
+    Jj = torch.stack([fx * dz, o, -fxx * dz, -fxx * y, fx + fxx * x, -fx * y,
+                      o, fy * dz, -fyy * dz, -fy - fyy * y, fyy * x, fy * x], dim=-1)
+    Jj = Jj.reshape(e, h, w, 2, 6)
     tx, ty, tz = t[..., 0], t[..., 1], t[..., 2]
-    Jd = torch.stack([fx * (tx - x * tz) / z, fy * (ty - y * tz) / z], dim=-1)
-    return Projection(coords, valid, Ji, Jj, Jd)
+    Jd = torch.stack([(fx * tx - fxx * tz) * iz, (fy * ty - fyy * tz) * iz], dim=-1)
+    return Projection(coords, valid, Jj, Jd, se3_adjoint(Gij))
 
 
 def induced_flow(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,

@@ -16,8 +16,9 @@ equals the dot product of f1(p) with the pooled, sampled f2):
 
 - :func:`build_corr_pyramid` + :func:`lookup_corr_pyramid`: DROID's precomputed volume,
   ``h * w * h * w * 4 / 3`` values per edge (about 12.6 M at 48 x 64), fast lookups;
-- :func:`pool_features` + :func:`lookup_corr_features`: nothing per edge is stored, each
-  lookup samples C-channel features (memory-light, for long videos or small machines).
+- :func:`pool_features` + :func:`lookup_corr_features`: nothing per edge is stored; each
+  lookup samples C-channel features, in pixel chunks (saves the volume's memory per edge,
+  at several times the lookup time on a CPU).
 """
 
 from __future__ import annotations
@@ -77,32 +78,16 @@ def _check_coords(coords: Tensor, e: int, h: int, w: int) -> None:
                          f"expected [{e}, {h}, {w}, 2]")
 
 
-def _gather_bilinear(vol: Tensor, pts: Tensor) -> Tensor:
-    """Bilinear samples [E, P, K] (float32) of maps vol [E, P, hl, wl] (any dtype) at pixel
-    coordinates pts [E, P, K, 2] (float32), zero outside. Gathering the four corners keeps
-    the coordinates in float32 whatever the volume's precision."""
-    e, p, hl, wl = vol.shape
-    flat = vol.reshape(e, p, hl * wl)
-    x, y = pts[..., 0], pts[..., 1]
-    x0, y0 = x.floor(), y.floor()
-    fx, fy = x - x0, y - y0
-    out = torch.zeros(pts.shape[:-1], dtype=torch.float32, device=vol.device)
-    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
-        xi, yi = x0 + dx, y0 + dy
-        inside = (xi >= 0) & (xi <= wl - 1) & (yi >= 0) & (yi <= hl - 1)
-        idx = (yi.clamp(0, hl - 1) * wl + xi.clamp(0, wl - 1)).long()
-        wgt = (fx if dx else 1 - fx) * (fy if dy else 1 - fy) * inside
-        out = out + torch.gather(flat, 2, idx.reshape(e, p, -1)).float() * wgt
-    return out
-
-
-def lookup_corr_pyramid(pyramid: list[Tensor], coords: Tensor, radius: int = 3) -> Tensor:
+def lookup_corr_pyramid(pyramid: list[Tensor], coords: Tensor, radius: int = 3,
+                        chunk: int = 8) -> Tensor:
     """Window lookup in precomputed volumes (from :func:`build_corr_pyramid`).
 
     Args:
         pyramid: levels [E, h * w, h_l, w_l] (float32, or float16 to halve the memory).
         coords: [E, h, w, 2] pixel coordinates (u, v) in frame j at level-0 resolution.
         radius: window radius r.
+        chunk: edges sampled at once; half-precision volumes are converted to float32 one
+            chunk at a time, so that the coordinates keep float32 precision.
 
     Returns:
         [E, levels * (2r + 1)^2, h, w] float32.
@@ -112,10 +97,20 @@ def lookup_corr_pyramid(pyramid: list[Tensor], coords: Tensor, radius: int = 3) 
     _check_coords(coords, e, h, w)
     if h * w != hw:
         raise InputError(f"correlation lookup: `coords` covers {h}x{w} pixels, the volume {hw}")
-    offsets = window_offsets(radius, coords.device)
-    centre = coords.float().reshape(e, hw, 1, 2)
-    out = [_gather_bilinear(vol, centre / 2 ** level + offsets)
-           for level, vol in enumerate(pyramid)]
+    out = []
+    for level, vol in enumerate(pyramid):
+        hl, wl = vol.shape[-2:]
+        grid = _sample_grid(coords.float(), level, radius, (hl, wl))  # [E, hw, K, 2]
+        k = grid.shape[2]
+        parts = []
+        for s in range(0, e, chunk):
+            v = vol[s:s + chunk].float()
+            n = v.shape[0]
+            smp = F.grid_sample(v.reshape(n * hw, 1, hl, wl),
+                                grid[s:s + chunk].reshape(n * hw, 1, k, 2),
+                                mode="bilinear", padding_mode="zeros", align_corners=False)
+            parts.append(smp.reshape(n, hw, k))
+        out.append(torch.cat(parts))
     return torch.cat(out, dim=-1).reshape(e, h, w, -1).permute(0, 3, 1, 2)
 
 
@@ -128,7 +123,7 @@ def pool_features(fmap: Tensor, levels: int = 4) -> list[Tensor]:
 
 
 def lookup_corr_features(fmap1: Tensor, pooled2: list[Tensor], coords: Tensor,
-                         radius: int = 3) -> Tensor:
+                         radius: int = 3, chunk: int = 1024) -> Tensor:
     """The same lookup as :func:`lookup_corr_pyramid`, evaluated from features.
 
     Args:
@@ -136,17 +131,23 @@ def lookup_corr_features(fmap1: Tensor, pooled2: list[Tensor], coords: Tensor,
         pooled2: :func:`pool_features` of frame j's features.
         coords: [E, h, w, 2] coordinates in frame j.
         radius: window radius r.
+        chunk: pixels of frame i sampled at once; bounds the transient
+            [E, C, chunk, (2r + 1)^2] samples.
 
     Returns:
-        [E, levels * (2r + 1)^2, h, w].
+        [E, levels * (2r + 1)^2, h, w] float32.
     """
     _check_fmaps(fmap1, pooled2[0])
     e, c, h, w = fmap1.shape
     _check_coords(coords, e, h, w)
-    f1 = fmap1.flatten(2)[:, :, :, None]  # [E, C, hw, 1]
+    f1 = fmap1.flatten(2).float()  # [E, C, hw]
     out = []
     for level, f2 in enumerate(pooled2):
-        grid = _sample_grid(coords.float(), level, radius, f2.shape[-2:]).to(f2.dtype)
-        s = F.grid_sample(f2, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        out.append((s * f1).sum(1) / math.sqrt(c))  # [E, hw, K]
+        grid = _sample_grid(coords.float(), level, radius, f2.shape[-2:])  # [E, hw, K, 2]
+        parts = []
+        for s in range(0, h * w, chunk):
+            smp = F.grid_sample(f2.float(), grid[:, s:s + chunk], mode="bilinear",
+                                padding_mode="zeros", align_corners=False)  # [E, C, n, K]
+            parts.append(torch.einsum("ecnk,ecn->enk", smp, f1[:, :, s:s + chunk]))
+        out.append(torch.cat(parts, dim=1) / math.sqrt(c))  # [E, hw, K]
     return torch.cat(out, dim=-1).reshape(e, h, w, -1).permute(0, 3, 1, 2)

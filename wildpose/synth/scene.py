@@ -278,8 +278,13 @@ def _clear(motion, radius: float, place: _Placement) -> bool:
         dist = np.linalg.norm(centres[:, None] - place.cam[None, :, :3, 3], axis=-1).min()
     if dist < radius + _CLEARANCE:
         return False
-    if place.bounds is not None and np.any(np.abs(centres) + radius > place.bounds + 1e-9):
-        return False
+    if place.bounds is not None:
+        # walls and ceiling keep the whole bound; objects may rest on (touch) the floor
+        b = place.bounds + 1e-9
+        if np.any(np.abs(centres[:, [0, 2]]) + radius > b[[0, 2]]):
+            return False
+        if np.any(centres[:, 1] - radius < -b[1]) or np.any(centres[:, 1] >= b[1]):
+            return False
     return True
 
 
@@ -313,9 +318,11 @@ def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: _
         if role == "pushed":
             cam0 = place.cam[0]
             fwd = cam0[:3, 2] * np.array([1.0, 0.0, 1.0])
+            if attempt >= tries // 2:  # no room ahead (a wall): beside the camera instead
+                fwd = rotation(np.array([0.0, 1.0, 0.0]), rng.uniform(-1.2, 1.2)) @ fwd
             fwd /= max(np.linalg.norm(fwd), 1e-9)
             size = np.array([0.45, 0.38, 0.35]) * shrink
-            centre = cam0[:3, 3] + fwd * (1.0 + rng.uniform(0.0, 0.4) + size[2])
+            centre = cam0[:3, 3] + fwd * (rng.uniform(0.3, 0.9) + size[2])
             if floor_y is not None:
                 centre[1] = floor_y - size[1]
             else:
@@ -382,15 +389,13 @@ def _coarse(cfg: SceneConfig, intrinsics: np.ndarray, rows: int = 24):
 def _mean_static_flow(layout: Primitive, path: CameraPath, times: np.ndarray,
                       rays: Rays, intr: np.ndarray, to_full: float) -> float:
     """Mean image motion (full-resolution px) of the layout between consecutive frames."""
-    scene = Scene(layout, [], None, intr, 0, 0, 1.0)
     picks = np.unique(np.linspace(0, len(times) - 2, min(12, len(times) - 1)).round().astype(int))
     c2w = path.c2w(times)
-    fx, fy, cx, cy = intr
     flows = []
     for k in picks:
-        hits, ids = scene.cast(rays, c2w[k], 0.0)
+        depth = cast(rays, c2w[k], intr, [layout], [np.eye(4)]).t
         h, w = rays.grid
-        pix, z, base = transport(hits.t.view(h, w).numpy(), ids.view(h, w).numpy(),
+        pix, z, base = transport(depth.view(h, w).numpy(), np.zeros((h, w), np.int16),
                                  c2w[k], c2w[k + 1], intr, np.broadcast_to(np.eye(4), (2, 4, 4)))
         flows.append((pix - base).norm(dim=0).mean().item())
     return float(np.mean(flows)) * to_full

@@ -194,7 +194,7 @@ def summarize(seq: SynthSequence) -> dict:
     dyn_ids = [k + 1 for k, o in enumerate(seq.scene.objects) if o.role == "dynamic"]
     info["dynamic_object_fraction"] = float(np.isin(seq.object_ids, dyn_ids).mean())
     info["moving_pixel_fraction"] = float(seq.dynamic_mask.mean())
-    picks = np.unique(np.linspace(0, len(seq) - 2, min(5, len(seq) - 1)).round().astype(int)) \
+    picks = np.unique(np.linspace(0, len(seq) - 2, min(3, len(seq) - 1)).round().astype(int)) \
         if len(seq) > 1 else []
     flows = []
     for k in picks:

@@ -132,11 +132,12 @@ def blur_levels(tile: np.ndarray, levels: int) -> list[np.ndarray]:
     spec = np.fft.fft2(tile, axes=(0, 1))
     out = []
     for k in range(levels):
-        sigma = 2.0**k / size  # in tiles
-        gain = np.exp(-2.0 * (np.pi * sigma) ** 2 * (freq[:, None] ** 2 + freq[None, :] ** 2))
         n = max(size >> k, 4)
         keep = np.concatenate([np.arange(n // 2), np.arange(size - n // 2, size)])
-        sub = (spec * gain[..., None])[np.ix_(keep, keep)]
+        f = freq[keep]
+        sigma = 2.0**k / size  # in tiles
+        gain = np.exp(-2.0 * (np.pi * sigma) ** 2 * (f[:, None] ** 2 + f[None, :] ** 2))
+        sub = spec[np.ix_(keep, keep)] * gain[..., None]
         out.append((np.fft.ifft2(sub, axes=(0, 1)).real * (n * n) / (size * size))
                    .astype(np.float32))
     return out
