@@ -70,7 +70,7 @@ def scipy_solve(pb, targets, p0, d0, scale):
         r = res_idx[k].reshape(-1)
         for f in (int(pb.ii[k]), int(pb.jj[k])):
             if f >= fixed:
-                c = npose_cols = np.arange(6 * (f - fixed), 6 * (f - fixed) + 6)
+                npose_cols = np.arange(6 * (f - fixed), 6 * (f - fixed) + 6)
                 rows.append(np.repeat(r, 6))
                 cols.append(np.tile(npose_cols, r.size))
         dcol = npose + int(pb.ii[k]) * h * w + np.arange(h * w)

@@ -63,12 +63,13 @@ def _gather(per_frame, idx):
 def _run(op, mk, frames, k8, iters=3):
     """The tracker's inner loop on a fixed graph, straight on the contracts."""
     per_frame = [dict(op.encode(im), **mk.encode(im), image=im) for im in frames]
-    ii = torch.tensor([0, 1, 1, 2])
-    jj = torch.tensor([1, 0, 2, 1])
+    n, h, w = len(frames), frames[0].shape[1] // 8, frames[0].shape[2] // 8
+    fwd = torch.arange(n - 1)
+    ii = torch.stack([fwd, fwd + 1], 1).flatten()  # (0,1), (1,0), (1,2), (2,1), ...
+    jj = torch.stack([fwd + 1, fwd], 1).flatten()
     fi, fj = _gather(per_frame, ii), _gather(per_frame, jj)
     fi["index"] = ii
     state, mstate = op.init_edges(fi, fj), mk.init_edges(fi, fj)
-    n, h, w = len(frames), H // 8, W // 8
     poses = se3_identity(n)
     disps = torch.full((n, h, w), 0.5)
     masks = []
@@ -104,6 +105,24 @@ def test_learned_frontend_runs_end_to_end_with_random_weights():
     # Edges 1 and 2 leave keyframe 1: one damping map (DROID's per-frame aggregation).
     torch.testing.assert_close(upd.damping[1], upd.damping[2])
     assert torch.isfinite(upd.weight).all() and 0 < upd.weight.min() and upd.weight.max() < 1
+
+
+def test_learned_frontend_on_a_synth_sequence():
+    from wildpose.synth.config import SceneConfig
+    from wildpose.synth.sequence import generate
+
+    seq = generate(SceneConfig(height=H, width=W, frames=4, texture_size=64))
+    frames = [torch.from_numpy(f).permute(2, 0, 1).float() / 255 for f in seq.rgb]
+    fx, fy, cx, cy = seq.intrinsics
+    k8 = torch.tensor([fx / 8, fy / 8, (cx + 0.5) / 8 - 0.5, (cy + 0.5) / 8 - 0.5],
+                      dtype=torch.float32)
+    bb, net, cfg = _tiny(seed=6)
+    op, mk = learned_frontend(bb, net, "cpu", cfg)
+    with torch.no_grad():
+        poses, disps, upd, masks = _run(op, mk, frames, k8, iters=2)
+    assert upd.target.shape == (6, H // 8, W // 8, 2) and masks[-1].shape == (6, H // 8, W // 8)
+    assert torch.isfinite(poses).all() and torch.isfinite(disps).all()
+    assert (poses[1:] - se3_identity(3)).abs().max() > 1e-6
 
 
 def test_gradients_reach_operator_and_detector_through_ba():

@@ -71,6 +71,8 @@ class CVDConfig:
         u_log_weight: c in ``r * u + c * log(1 / u)`` (0.25).
         u_init_max: initial u = clip(min(static_prob, u_init_max), 1e-3, 1) (MegaSaM clips
             the motion probability to <= 0.5).
+        guided_flow: start each flow from the one that the poses and the initial disparity
+            induce (large camera motions; see :class:`~videodepth.flow.DISFlow`).
         min_rel_depth: a pair point counts only where its depth in camera j exceeds this
             fraction of its depth in camera i (DROID-SLAM's 0.2), i.e. it is in front.
         gate_px, gate_rel: a flow vector is dropped when the starting geometry (initial
@@ -98,6 +100,7 @@ class CVDConfig:
     w_normal: float = 5.0
     u_log_weight: float = 0.25
     u_init_max: float = 0.5
+    guided_flow: bool = True
     min_rel_depth: float = 0.2
     gate_px: float = 3.0
     gate_rel: float = 0.1
@@ -376,47 +379,48 @@ class _Priors:
         self.alpha = alpha
         self.cfg = cfg
 
-    def _normals(self, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        # Unit normals [3, n, h, w], un-normalised vector m and its norm.
+    def _normals(self, y: Tensor) -> tuple[list[Tensor], Tensor]:
+        # Components of the unit normals (3 x [n, h, w]) and 1 / |m|.
         yu, yv = _forward_diff(y, 2), _forward_diff(y, 1)
-        m = torch.stack([self.fx * yu, self.fy * yv, 1 - self.au * yu - self.av * yv])
-        norm = m.norm(dim=0).clamp_min(1e-9)
-        return m / norm, m, norm
+        m2 = (1 - self.au * yu).sub_(self.av * yv)
+        m0, m1 = yu.mul_(self.fx), yv.mul_(self.fy)
+        inv = (m0 * m0).add_(m1 * m1).add_(m2 * m2).clamp_min_(1e-18).rsqrt_()
+        return [m0.mul_(inv), m1.mul_(inv), m2.mul_(inv)], inv
 
-    def grads(self, y: Tensor) -> tuple[Tensor, Tensor, dict]:
+    def grads(self, y: Tensor) -> tuple[float, Tensor, dict]:
         """Weighted prior loss and its gradient w.r.t. ``y`` ``[n, h, w]``."""
         cfg = self.cfg
-        n, h, w = y.shape
-        count = float(n * h * w)
+        count = float(y.numel())
         g = y - self.y0
-        grad = torch.zeros_like(y)
         # Scale invariant: mean over frames of var(g).
-        gc = g - g.mean((1, 2), keepdim=True)
-        si = gc.pow(2).mean()
-        grad.add_(gc, alpha=2 * cfg.w_si / count)
+        grad = g - g.mean((1, 2), keepdim=True)
+        si = float(grad.pow(2).mean())
+        grad.mul_(2 * cfg.w_si / count)
         # Multi-scale gradient matching on the subgrids g[::k, ::k] (cost ~ 1/k^2).
         gm = 0.0
         for k in self.SCALES:
-            gk = g[:, ::k, ::k].contiguous()
-            acc = torch.zeros_like(gk)
+            gk = g[:, ::k, ::k]
+            acc = grad if k == 1 else torch.zeros_like(gk)
             scale = cfg.w_grad / (len(self.SCALES) * gk.numel())
             for dim in (1, 2):
                 dk = _forward_diff(gk, dim)
                 gm += float(dk.abs().sum()) / gk.numel()
-                _forward_diff_adjoint(torch.sign(dk) * scale, dim, acc)
-            grad[:, ::k, ::k] += acc
+                _forward_diff_adjoint(dk.sign_().mul_(scale), dim, acc)
+            if k > 1:
+                grad[:, ::k, ::k] += acc
         gm /= len(self.SCALES)
         # Normals: d(1 - n.n0)/dm = -(n0 - (n.n0) n) / |m|.
-        nrm, _, norm = self._normals(y)
-        cos = (nrm * self.n0).sum(0)
+        nrm, inv = self._normals(y)
+        cos = nrm[0] * self.n0[0] + nrm[1] * self.n0[1] + nrm[2] * self.n0[2]
         normal = float((self.alpha * (1 - cos)).sum()) / count
-        dm = -(self.n0 - cos * nrm) / norm * (self.alpha * cfg.w_normal / count)
-        g_yu = self.fx * dm[0] - self.au * dm[2]
-        g_yv = self.fy * dm[1] - self.av * dm[2]
+        a = inv.mul_(self.alpha).mul_(-cfg.w_normal / count)
+        dm = [(n0 - cos * nk).mul_(a) for n0, nk in zip(self.n0, nrm)]
+        g_yu = dm[0].mul_(self.fx).sub_(self.au * dm[2])
+        g_yv = dm[1].mul_(self.fy).sub_(self.av * dm[2])
         _forward_diff_adjoint(g_yu, 2, grad)
         _forward_diff_adjoint(g_yv, 1, grad)
-        loss = cfg.w_si * float(si) + cfg.w_grad * gm + cfg.w_normal * normal
-        return torch.tensor(loss), grad, {"si": float(si), "grad": gm, "normal": normal}
+        loss = cfg.w_si * si + cfg.w_grad * gm + cfg.w_normal * normal
+        return loss, grad, {"si": si, "grad": gm, "normal": normal}
 
 
 # ----------------------------------------------------------------------------- one window
@@ -577,7 +581,10 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
     tick = progress or (lambda k: None)
     for s0, s1 in windows:
         t0 = time.perf_counter()
-        step_flows = compute_step_flows(small[s0:s1], provider, cfg.flow)
+        guide = None
+        if cfg.guided_flow:
+            guide = (torch.exp(y0_all[s0:s1]).cpu().numpy(), c2w[s0:s1].cpu().numpy(), K_half)
+        step_flows = compute_step_flows(small[s0:s1], provider, cfg.flow, guide)
         t_flow += time.perf_counter() - t0
         stats["n_pairs"] += sum(2 * sf.fwd.shape[0] for sf in step_flows)
         # Frames shared with the previous window start from its result.

@@ -16,17 +16,28 @@ import numpy as np
 
 from wildpose.errors import InputError
 
-__all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "compute_step_flows"]
+__all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "geometric_flow",
+           "compute_step_flows", "n_pairs"]
 
 
 class FlowProvider(Protocol):
-    """Anything that maps two RGB frames ``[H, W, 3]`` uint8 to a flow ``[H, W, 2]`` float32."""
+    """Maps two RGB frames ``[H, W, 3]`` uint8 to a flow ``[H, W, 2]`` float32 (i -> j).
 
-    def __call__(self, img_i: np.ndarray, img_j: np.ndarray) -> np.ndarray: ...
+    ``init`` (optional, ``[H, W, 2]``) is a guess of the flow, e.g. induced by known poses
+    and an initial depth; a provider may refine it or ignore it.
+    """
+
+    def __call__(self, img_i: np.ndarray, img_j: np.ndarray,
+                 init: np.ndarray | None = None) -> np.ndarray: ...
 
 
 class DISFlow:
     """OpenCV DIS optical flow (weight free, CPU).
+
+    With an initial flow f0, frame j is first warped by f0 (``j'(p) = j(p + f0(p))``), DIS
+    finds the residual r from i to j', and the flow is ``r(p) + f0(p + r(p))``: large camera
+    motions that DIS alone misses become small residuals (OpenCV 5 dropped DIS's own
+    initial-flow option).
 
     Args:
         preset: ``"ultrafast"``, ``"fast"`` or ``"medium"`` (default; the best quality of the three).
@@ -41,10 +52,16 @@ class DISFlow:
             raise InputError(f"unknown DIS preset {preset!r}; use one of {sorted(self._PRESETS)}")
         self._dis = cv2.DISOpticalFlow_create(self._PRESETS[preset])
 
-    def __call__(self, img_i: np.ndarray, img_j: np.ndarray) -> np.ndarray:
+    def __call__(self, img_i: np.ndarray, img_j: np.ndarray,
+                 init: np.ndarray | None = None) -> np.ndarray:
         gi = cv2.cvtColor(img_i, cv2.COLOR_RGB2GRAY)
         gj = cv2.cvtColor(img_j, cv2.COLOR_RGB2GRAY)
-        return self._dis.calc(gi, gj, None).astype(np.float32)
+        if init is None:
+            return self._dis.calc(gi, gj, None).astype(np.float32)
+        grid = _pixel_grid(*gi.shape)
+        warped = _sample_bilinear(gj, grid + init)
+        res = self._dis.calc(gi, warped, None)
+        return (res + _sample_bilinear(init.astype(np.float32), grid + res)).astype(np.float32)
 
 
 @dataclass
@@ -86,6 +103,12 @@ class StepFlows:
     bwd_valid: np.ndarray
 
 
+def _pixel_grid(h: int, w: int) -> np.ndarray:
+    # [h, w, 2] float32 (u, v).
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    return np.stack([u, v], -1)
+
+
 def _sample_bilinear(img: np.ndarray, coords: np.ndarray) -> np.ndarray:
     # img [h, w, C], coords [h, w, 2] (u, v); border-replicated bilinear lookup.
     return cv2.remap(img, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR,
@@ -103,15 +126,34 @@ def fb_valid(fwd: np.ndarray, bwd: np.ndarray, thresh: float = 1.0) -> np.ndarra
         ``|fwd(p) + bwd(p + fwd(p))| < thresh``.
     """
     h, w = fwd.shape[:2]
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    tu, tv = u + fwd[..., 0], v + fwd[..., 1]
-    back = _sample_bilinear(bwd, np.stack([tu, tv], -1))
+    target = _pixel_grid(h, w) + fwd
+    tu, tv = target[..., 0], target[..., 1]
+    back = _sample_bilinear(bwd, target)
     err = np.linalg.norm(fwd + back, axis=-1)
     inside = (tu >= 0) & (tu <= w - 1) & (tv >= 0) & (tv <= h - 1)
     return inside & (err < thresh)
 
 
+def geometric_flow(disp: np.ndarray, T_ji: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Flow ``[h, w, 2]`` that camera motion induces on frame i.
+
+    Args:
+        disp: ``[h, w]`` disparity of frame i (> 0) in the poses' unit.
+        T_ji: ``[4, 4]`` transform from camera i to camera j (``w2c_j @ c2w_i``).
+        intrinsics: ``[4]`` of the ``h x w`` maps.
+    """
+    fx, fy, cx, cy = intrinsics
+    grid = _pixel_grid(*disp.shape)
+    ray = np.stack([(grid[..., 0] - cx) / fx, (grid[..., 1] - cy) / fy,
+                    np.ones(disp.shape, np.float32)], -1)
+    pts = ray @ T_ji[:3, :3].T.astype(np.float32) + T_ji[:3, 3].astype(np.float32) * disp[..., None]
+    z = np.maximum(pts[..., 2], 1e-6)
+    proj = np.stack([fx * pts[..., 0] / z + cx, fy * pts[..., 1] / z + cy], -1)
+    return (proj - grid).astype(np.float32)
+
+
 def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowConfig,
+                       guide: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                        progress=None) -> list[StepFlows]:
     """Flows of every pair (i, i + s), both directions, for each step s shorter than the clip.
 
@@ -119,6 +161,8 @@ def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowC
         frames: ``[N, h, w, 3]`` uint8 RGB at the flow resolution.
         provider: flow function (default choice: :class:`DISFlow`).
         config: step sizes and forward-backward threshold.
+        guide: optional ``(disp [N, h, w], c2w [N, 4, 4], intrinsics [4])``: the flow that
+            these induce (:func:`geometric_flow`) is given to the provider as its initial flow.
         progress: optional callable ``progress(n_done_pairs)`` for progress bars.
     Returns:
         one :class:`StepFlows` per usable step (steps >= N are dropped).
@@ -126,10 +170,18 @@ def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowC
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise InputError(f"flow frames must be [N, h, w, 3] uint8, got {frames.shape} {frames.dtype}")
     n = frames.shape[0]
+    if guide is not None:
+        disp, c2w, K = guide
+        w2c = np.linalg.inv(c2w)
+
+    def flow(i: int, j: int) -> np.ndarray:
+        init = None if guide is None else geometric_flow(disp[i], w2c[j] @ c2w[i], K)
+        return provider(frames[i], frames[j], init)
+
     out = []
     for s in (s for s in config.steps if s < n):
-        fwd = np.stack([provider(frames[k], frames[k + s]) for k in range(n - s)])
-        bwd = np.stack([provider(frames[k + s], frames[k]) for k in range(n - s)])
+        fwd = np.stack([flow(k, k + s) for k in range(n - s)])
+        bwd = np.stack([flow(k + s, k) for k in range(n - s)])
         fv = np.stack([fb_valid(f, b, config.fb_thresh) for f, b in zip(fwd, bwd)])
         bv = np.stack([fb_valid(b, f, config.fb_thresh) for f, b in zip(fwd, bwd)])
         out.append(StepFlows(s, fwd, bwd, fv, bv))

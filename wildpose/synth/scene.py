@@ -313,9 +313,7 @@ def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: _
     for attempt in range(tries):
         shrink = 0.85 ** (attempt // 10)
         kind = str(rng.choice(["box", "sphere", "cylinder", "slab"]))
-        if role == "pushed":
-            kind = "box"
-        if role == "pushed":
+        if role == "pushed":  # a table-like box on the floor ahead of the camera
             cam0 = place.cam[0]
             fwd = cam0[:3, 2] * np.array([1.0, 0.0, 1.0])
             if attempt >= tries // 2:  # no room ahead (a wall): beside the camera instead

@@ -1,0 +1,243 @@
+"""Writers of the depth stage's outputs (docs/formats.md), all atomic.
+
+- depth: 16-bit PNG, value / 5000 = depth (TUM/Bonn scale; 0 = missing; depths beyond
+  65535 / 5000 = 13.107 units are written as 0), and float ``depth.npz``;
+- masks: 8-bit PNG, 255 = moving;
+- point clouds: binary little-endian PLY (x, y, z float32, red, green, blue uchar);
+- meshes: PLY / OBJ / GLB through Open3D (format from the suffix);
+- COLMAP text model (``cameras.txt`` PINHOLE, ``images.txt`` world-to-camera with qw first
+  and an empty POINTS2D line per image, ``points3D.txt`` without tracks);
+- nerfstudio ``transforms.json``: camera-to-world in OpenGL axes (OpenCV c2w @
+  diag(1, -1, -1, 1));
+- preview video: RGB | colour-mapped depth | dynamic mask, side by side (mp4v).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from wildpose.errors import InputError
+
+from .atomic import atomic_path, atomic_write_text
+from .fusion import PointCloud, _open3d
+
+__all__ = ["DEPTH_PNG_SCALE", "write_depth_png", "read_depth_png", "write_depth_npz",
+           "write_mask_png", "write_ply_points", "write_mesh", "write_colmap_text",
+           "write_transforms_json", "opencv_to_opengl", "write_preview_video", "colorize_depth"]
+
+DEPTH_PNG_SCALE = 5000.0
+_GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _imwrite(path: Path, img: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise OSError(f"OpenCV could not write {path}")
+
+
+def write_depth_png(path: str | Path, depth: np.ndarray, scale: float = DEPTH_PNG_SCALE) -> int:
+    """16-bit depth PNG ``round(depth * scale)``; returns how many pixels were out of range."""
+    depth = np.asarray(depth, np.float64)
+    if depth.ndim != 2:
+        raise InputError(f"depth PNG needs an [H, W] map, got {depth.shape}")
+    val = np.where(np.isfinite(depth) & (depth > 0), np.rint(depth * scale), 0)
+    over = val > 65535
+    _imwrite(Path(path), np.where(over, 0, val).astype(np.uint16))
+    return int(over.sum())
+
+
+def read_depth_png(path: str | Path, scale: float = DEPTH_PNG_SCALE) -> np.ndarray:
+    """Inverse of :func:`write_depth_png`: ``[H, W]`` float32, 0 = missing."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.uint16 or img.ndim != 2:
+        raise InputError(f"{path}: not a 16-bit single-channel PNG")
+    return img.astype(np.float32) / scale
+
+
+def write_depth_npz(path: str | Path, depth: np.ndarray, uncertainty: np.ndarray,
+                    frame_indices: np.ndarray, intrinsics: np.ndarray) -> None:
+    """``depth.npz``: ``depth [N,H,W]`` float32, ``uncertainty``, ``frame_indices``, ``intrinsics``."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, depth=np.asarray(depth, np.float32), uncertainty=np.asarray(uncertainty, np.float32),
+                     frame_indices=np.asarray(frame_indices, np.int64),
+                     intrinsics=np.asarray(intrinsics, np.float64))
+
+
+def write_mask_png(path: str | Path, dynamic: np.ndarray) -> None:
+    """Dynamic mask PNG (bool or [0, 1] float, True / > 0.5 = moving -> 255)."""
+    _imwrite(Path(path), np.where(np.asarray(dynamic) > 0.5, 255, 0).astype(np.uint8))
+
+
+def write_ply_points(path: str | Path, cloud: PointCloud) -> None:
+    """Binary PLY point cloud with colours."""
+    n = len(cloud)
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    rec = np.empty(n, dtype=[("p", "<f4", 3), ("c", "u1", 3)])
+    rec["p"], rec["c"] = cloud.points, cloud.colors
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(rec.tobytes())
+
+
+def _glb_bytes(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None,
+               colors: np.ndarray | None) -> bytes:
+    # glTF 2.0 binary: one mesh primitive; float32 attributes, uint32 indices, 4-byte aligned.
+    arrays = [("POSITION", vertices.astype("<f4"), "VEC3")]
+    if normals is not None and len(normals) == len(vertices):
+        arrays.append(("NORMAL", normals.astype("<f4"), "VEC3"))
+    if colors is not None and len(colors) == len(vertices):
+        arrays.append(("COLOR_0", colors.astype("<f4"), "VEC3"))
+    arrays.append(("indices", faces.astype("<u4").reshape(-1), "SCALAR"))
+    blob, views, accessors = b"", [], []
+    for k, (name, arr, kind) in enumerate(arrays):
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": arr.nbytes,
+                      "target": 34963 if name == "indices" else 34962})
+        acc = {"bufferView": k, "componentType": 5125 if name == "indices" else 5126,
+               "count": int(len(arr)), "type": kind}
+        if name == "POSITION":
+            acc["min"], acc["max"] = arr.min(0).tolist(), arr.max(0).tolist()
+        accessors.append(acc)
+        blob += arr.tobytes()
+    attrs = {name: k for k, (name, _, _) in enumerate(arrays[:-1])}
+    doc = {"asset": {"version": "2.0", "generator": "wildpose videodepth"},
+           "buffers": [{"byteLength": len(blob)}], "bufferViews": views, "accessors": accessors,
+           "meshes": [{"primitives": [{"attributes": attrs, "indices": len(arrays) - 1, "mode": 4}]}],
+           "nodes": [{"mesh": 0}], "scenes": [{"nodes": [0]}], "scene": 0}
+    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    js += b" " * (-len(js) % 4)
+    blob += b"\0" * (-len(blob) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    head = np.array([0x46546C67, 2, total, len(js), 0x4E4F534A], "<u4").tobytes()
+    return head + js + np.array([len(blob), 0x004E4942], "<u4").tobytes() + blob
+
+
+def write_mesh(path: str | Path, mesh) -> None:
+    """Write an Open3D mesh with vertex colours; the format (.ply, .obj, .glb) follows the suffix.
+
+    GLB is written here (glTF 2.0 binary, world coordinates as they are), because Open3D
+    0.20's own GLB output cannot be read back.
+    """
+    o3d = _open3d()
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".ply", ".obj", ".glb"):
+        raise InputError(f"mesh format must be .ply, .obj or .glb, got {path}")
+    if len(mesh.triangles) == 0:
+        raise InputError(f"mesh for {path} has no triangles")
+    with atomic_path(path) as tmp:
+        if suffix == ".glb":
+            tmp.write_bytes(_glb_bytes(
+                np.asarray(mesh.vertices), np.asarray(mesh.triangles),
+                np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None,
+                np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None))
+        elif not o3d.io.write_triangle_mesh(str(tmp), mesh, write_vertex_colors=True):
+            raise OSError(f"Open3D could not write {path}")
+    if path.suffix.lower() == ".obj":  # Open3D writes a material file beside the temporary name
+        for extra in path.parent.glob(f".{path.stem}.*.mtl"):
+            extra.unlink()
+
+
+def write_colmap_text(folder: str | Path, c2w: np.ndarray, intrinsics, size: tuple[int, int],
+                      image_names: Sequence[str], cloud: PointCloud | None = None) -> None:
+    """COLMAP text model (one PINHOLE camera) in ``folder`` (e.g. ``out/sparse/0``).
+
+    Args:
+        c2w: ``[N, 4, 4]`` camera-to-world (OpenCV axes, as COLMAP's); written as world-to-camera.
+        intrinsics: ``[4]`` of images of ``size = (H, W)``.
+        image_names: N file names relative to the image folder.
+        cloud: points for ``points3D.txt`` (no tracks), or None for an empty file.
+    """
+    c2w = np.asarray(c2w, np.float64)
+    if c2w.ndim != 3 or c2w.shape[1:] != (4, 4) or len(image_names) != len(c2w):
+        raise InputError(f"COLMAP export: {len(image_names)} names for poses of shape {c2w.shape}")
+    folder = Path(folder)
+    fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
+    h, w = size
+    atomic_write_text(folder / "cameras.txt",
+                      "# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+                      f"1 PINHOLE {w} {h} {fx:.10g} {fy:.10g} {cx:.10g} {cy:.10g}\n")
+    w2c = np.linalg.inv(c2w)
+    q = Rotation.from_matrix(w2c[:, :3, :3]).as_quat()  # x, y, z, w
+    lines = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# POINTS2D[] as (X, Y, POINT3D_ID)"]
+    for k, (qk, tk, name) in enumerate(zip(q, w2c[:, :3, 3], image_names), start=1):
+        lines.append(f"{k} {qk[3]:.12g} {qk[0]:.12g} {qk[1]:.12g} {qk[2]:.12g} "
+                     f"{tk[0]:.12g} {tk[1]:.12g} {tk[2]:.12g} 1 {name}")
+        lines.append("")  # POINTS2D: none
+    atomic_write_text(folder / "images.txt", "\n".join(lines) + "\n")
+    rows = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+    if cloud is not None:
+        rows += [f"{k} {p[0]:.7g} {p[1]:.7g} {p[2]:.7g} {c[0]} {c[1]} {c[2]} 0"
+                 for k, (p, c) in enumerate(zip(cloud.points, cloud.colors), start=1)]
+    atomic_write_text(folder / "points3D.txt", "\n".join(rows) + "\n")
+
+
+def opencv_to_opengl(c2w: np.ndarray) -> np.ndarray:
+    """Camera-to-world ``[..., 4, 4]`` from OpenCV axes (x right, y down, z forward) to OpenGL."""
+    return np.asarray(c2w, np.float64) @ _GL_FROM_CV
+
+
+def write_transforms_json(path: str | Path, c2w: np.ndarray, intrinsics, size: tuple[int, int],
+                          image_paths: Sequence[str], depth_paths: Sequence[str] | None = None,
+                          mask_paths: Sequence[str] | None = None) -> None:
+    """nerfstudio ``transforms.json`` (one shared pinhole camera, OpenGL camera-to-world).
+
+    ``mask_paths`` are nerfstudio masks (0 = ignore, i.e. moving pixels), relative paths.
+    """
+    c2w = np.asarray(c2w, np.float64)
+    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics, np.float64))
+    h, w = size
+    frames = []
+    for k, m in enumerate(opencv_to_opengl(c2w)):
+        fr = {"file_path": str(image_paths[k]), "transform_matrix": m.tolist()}
+        if depth_paths is not None:
+            fr["depth_file_path"] = str(depth_paths[k])
+        if mask_paths is not None:
+            fr["mask_path"] = str(mask_paths[k])
+        frames.append(fr)
+    doc = {"camera_model": "OPENCV", "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": int(w),
+           "h": int(h), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+           "depth_unit_scale_factor": 1.0 / DEPTH_PNG_SCALE, "frames": frames}
+    atomic_write_text(path, json.dumps(doc, indent=2))
+
+
+def colorize_depth(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``[H, W, 3]`` uint8 RGB turbo colour map of inverse depth between depths ``lo`` and ``hi``."""
+    with np.errstate(divide="ignore"):
+        inv = np.where(depth > 0, 1.0 / np.maximum(depth, 1e-9), 0.0)
+    a, b = 1.0 / hi, 1.0 / lo
+    t = np.clip((inv - a) / max(b - a, 1e-12), 0, 1)
+    bgr = cv2.applyColorMap((t * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    bgr[depth <= 0] = 0
+    return bgr[..., ::-1]
+
+
+def write_preview_video(path: str | Path, rgb: np.ndarray, depth: np.ndarray,
+                        dynamic: np.ndarray | None = None, fps: float = 10.0) -> None:
+    """``[N, H, W, 3]`` RGB | depth | mask side by side as an mp4 (frames resized to the depth's size)."""
+    n, h, w = depth.shape
+    pos = depth[depth > 0]
+    lo, hi = (np.percentile(pos, 2), np.percentile(pos, 98)) if pos.size else (1.0, 2.0)
+    with atomic_path(path) as tmp:
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (3 * w, h))
+        if not writer.isOpened():
+            raise OSError(f"OpenCV cannot encode mp4 video for {path}")
+        try:
+            for i in range(n):
+                img = cv2.resize(rgb[i], (w, h), interpolation=cv2.INTER_AREA)
+                mask = np.zeros((h, w, 3), np.uint8)
+                if dynamic is not None:
+                    mask[dynamic[i] > 0.5] = 255
+                panel = np.concatenate([img, colorize_depth(depth[i], lo, hi), mask], axis=1)
+                writer.write(np.ascontiguousarray(panel[..., ::-1]))
+        finally:
+            writer.release()

@@ -1,0 +1,266 @@
+"""Fusion of consistent video depth into a point cloud and a TSDF mesh.
+
+Inputs follow docs/conventions.md: depth ``[N, h, w]`` float32 (the poses' unit, 0 = missing),
+RGB ``[N, h, w, 3]`` uint8 at the same resolution, ``c2w [N, 4, 4]``, intrinsics ``[4]`` of
+the depth maps, static masks ``[N, h, w]`` bool (True = static; dynamic pixels never enter
+the geometry).
+
+- :func:`consistent_mask`: pixels whose depth agrees with the neighbouring frames' depth
+  (the point projected into frame j lands where frame j sees the same depth).
+- :func:`fuse_points`: back-projects static, consistent pixels, then voxel downsampling and
+  statistical outlier removal.
+- :func:`tsdf_mesh`: Open3D ScalableTSDFVolume with colour (float depth: depth_scale 1,
+  convert_rgb_to_intensity False; depth_trunc and voxel size from the scene's depth).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from wildpose.errors import InputError
+
+__all__ = ["FusionConfig", "PointCloud", "consistent_mask", "fuse_points", "voxel_downsample",
+           "remove_outliers", "tsdf_mesh", "sample_mesh", "chamfer_distance", "scene_depth"]
+
+
+@dataclass
+class FusionConfig:
+    """Settings of point-cloud and mesh fusion.
+
+    Attributes:
+        neighbours: frame offsets checked for depth agreement.
+        rel_tol: depths agree when ``|z_proj - d_j| < rel_tol * d_j``.
+        min_agree: a pixel is consistent when at least this many neighbours that see it agree.
+        max_uncertainty: pixels with CVD uncertainty above this are dropped (1 = keep all).
+        voxel_size: point-cloud voxel in the poses' unit; None = median depth / 200.
+        outlier_neighbours, outlier_std: statistical outlier removal: drop points whose mean
+            distance to their k neighbours exceeds the mean + std_ratio * std of all points.
+        tsdf_voxel: TSDF voxel; None = median depth / 150.
+        tsdf_trunc: SDF truncation in voxels.
+        depth_trunc: depths beyond this are not integrated; None = 1.5 x the 95th percentile.
+    """
+
+    neighbours: tuple[int, ...] = (-2, -1, 1, 2)
+    rel_tol: float = 0.05
+    min_agree: int = 1
+    max_uncertainty: float = 0.9
+    voxel_size: float | None = None
+    outlier_neighbours: int = 16
+    outlier_std: float = 2.0
+    tsdf_voxel: float | None = None
+    tsdf_trunc: float = 4.0
+    depth_trunc: float | None = None
+
+
+@dataclass
+class PointCloud:
+    """``points [M, 3]`` float32 world coordinates and ``colors [M, 3]`` uint8 RGB."""
+
+    points: np.ndarray
+    colors: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _check(depth: np.ndarray, rgb: np.ndarray | None, c2w: np.ndarray, mask: np.ndarray | None) -> None:
+    if depth.ndim != 3:
+        raise InputError(f"depth must be [N, h, w], got {depth.shape}")
+    n = depth.shape[0]
+    if c2w.shape != (n, 4, 4):
+        raise InputError(f"c2w must be [N={n}, 4, 4], got {c2w.shape}")
+    if rgb is not None and rgb.shape != depth.shape + (3,):
+        raise InputError(f"rgb must be [N, h, w, 3] matching depth {depth.shape}, got {rgb.shape}")
+    if mask is not None and mask.shape != depth.shape:
+        raise InputError(f"static mask must match depth {depth.shape}, got {mask.shape}")
+
+
+def scene_depth(depth: np.ndarray) -> float:
+    """Median of the positive depths (the scene's scale)."""
+    pos = depth[np.isfinite(depth) & (depth > 0)]
+    if pos.size == 0:
+        raise InputError("depth has no positive value")
+    return float(np.median(pos))
+
+
+def _rays(h: int, w: int, K: np.ndarray) -> np.ndarray:
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    return np.stack([(u - K[2]) / K[0], (v - K[3]) / K[1], np.ones_like(u)], -1)
+
+
+def consistent_mask(depth: np.ndarray, c2w: np.ndarray, intrinsics, config: FusionConfig | None = None,
+                    static: np.ndarray | None = None) -> np.ndarray:
+    """Pixels whose depth the neighbouring frames confirm.
+
+    Args:
+        depth: ``[N, h, w]`` depth, 0 = missing; c2w: ``[N, 4, 4]``; intrinsics: ``[4]``.
+        static: optional ``[N, h, w]`` bool (True = static); neighbours' dynamic pixels do
+            not confirm anything.
+    Returns:
+        ``[N, h, w]`` bool. With a single frame every valid pixel counts as consistent.
+    """
+    cfg = config or FusionConfig()
+    depth = np.asarray(depth, np.float32)
+    c2w = np.asarray(c2w, np.float64)
+    _check(depth, None, c2w, static)
+    n, h, w = depth.shape
+    K = np.asarray(intrinsics, np.float64)
+    rays = _rays(h, w, K)
+    w2c = np.linalg.inv(c2w)
+    valid = depth > 0
+    if n == 1:
+        return valid.copy()
+    agree = np.zeros(depth.shape, np.int16)
+    for i in range(n):
+        pts = rays * depth[i][..., None]
+        for off in cfg.neighbours:
+            j = i + off
+            if not 0 <= j < n:
+                continue
+            T = w2c[j] @ c2w[i]
+            q = pts @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+            z = q[..., 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = np.rint(K[0] * q[..., 0] / z + K[2])
+                v = np.rint(K[1] * q[..., 1] / z + K[3])
+            inside = valid[i] & (z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+            ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
+            dj = depth[j][vi, ui]
+            ok = (dj > 0) & (np.abs(z[inside] - dj) < cfg.rel_tol * dj)
+            if static is not None:
+                ok &= static[j][vi, ui]
+            agree[i][inside] += ok
+    return valid & (agree >= cfg.min_agree)
+
+
+def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Average points and colours per voxel of edge ``voxel``; returns ``[M', 3]`` each."""
+    if voxel <= 0:
+        raise InputError(f"voxel size must be > 0, got {voxel}")
+    if len(points) == 0:
+        return points, colors
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(0)
+    span = keys.max(0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    m = len(counts)
+    out_p = np.stack([np.bincount(inv, points[:, k], m) for k in range(3)], 1) / counts[:, None]
+    out_c = np.stack([np.bincount(inv, colors[:, k].astype(np.float64), m) for k in range(3)], 1)
+    out_c = out_c / counts[:, None]
+    return out_p.astype(np.float32), np.clip(np.rint(out_c), 0, 255).astype(np.uint8)
+
+
+def remove_outliers(points: np.ndarray, k: int = 16, std_ratio: float = 2.0) -> np.ndarray:
+    """Statistical outlier test; returns a ``[M]`` bool keep-mask."""
+    if len(points) <= k:
+        return np.ones(len(points), bool)
+    dist, _ = cKDTree(points).query(points, k=k + 1)
+    mean = dist[:, 1:].mean(1)
+    return mean <= mean.mean() + std_ratio * mean.std()
+
+
+def fuse_points(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
+                static: np.ndarray | None = None, uncertainty: np.ndarray | None = None,
+                config: FusionConfig | None = None) -> PointCloud:
+    """Static, multi-view-consistent point cloud.
+
+    Args:
+        depth: ``[N, h, w]``; rgb: ``[N, h, w, 3]`` uint8; c2w: ``[N, 4, 4]``;
+        intrinsics: ``[4]`` of the depth maps.
+        static: ``[N, h, w]`` bool (True = static) or None (all static).
+        uncertainty: ``[N, h, w]`` CVD uncertainty in [0, 1) or None.
+    Returns:
+        :class:`PointCloud` in world coordinates.
+    """
+    cfg = config or FusionConfig()
+    depth = np.asarray(depth, np.float32)
+    c2w = np.asarray(c2w, np.float64)
+    _check(depth, rgb, c2w, static)
+    keep = consistent_mask(depth, c2w, intrinsics, cfg, static)
+    if static is not None:
+        keep &= static
+    if uncertainty is not None:
+        keep &= uncertainty <= cfg.max_uncertainty
+    n, h, w = depth.shape
+    rays = _rays(h, w, np.asarray(intrinsics, np.float64))
+    pts, cols = [], []
+    for i in range(n):
+        m = keep[i]
+        pc = rays[m] * depth[i][m][:, None]
+        pts.append(pc @ c2w[i, :3, :3].T.astype(np.float32) + c2w[i, :3, 3].astype(np.float32))
+        cols.append(rgb[i][m])
+    points = np.concatenate(pts) if pts else np.zeros((0, 3), np.float32)
+    colors = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
+    if len(points) == 0:
+        return PointCloud(points.astype(np.float32), colors.astype(np.uint8))
+    voxel = cfg.voxel_size or scene_depth(depth) / 200.0
+    points, colors = voxel_downsample(points, colors, voxel)
+    ok = remove_outliers(points, cfg.outlier_neighbours, cfg.outlier_std)
+    return PointCloud(points[ok], colors[ok])
+
+
+def _open3d():
+    try:
+        import open3d as o3d
+    except ImportError as e:  # optional dependency (extra "mesh")
+        raise ImportError("meshing needs Open3D: pip install 'wildpose[mesh]' (open3d-cpu); "
+                          "on Debian it also needs libusb-1.0-0") from e
+    return o3d
+
+
+def tsdf_mesh(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
+              static: np.ndarray | None = None, config: FusionConfig | None = None):
+    """Coloured TSDF mesh (Open3D ``TriangleMesh``) of the static scene.
+
+    Args:
+        depth: ``[N, h, w]`` float depth (0 = missing); rgb: ``[N, h, w, 3]`` uint8;
+        c2w: ``[N, 4, 4]``; intrinsics: ``[4]``; static: ``[N, h, w]`` bool or None.
+    Returns:
+        ``open3d.geometry.TriangleMesh`` with vertex colours, in world coordinates.
+    """
+    o3d = _open3d()
+    cfg = config or FusionConfig()
+    depth = np.asarray(depth, np.float32)
+    c2w = np.asarray(c2w, np.float64)
+    _check(depth, rgb, c2w, static)
+    n, h, w = depth.shape
+    med = scene_depth(depth)
+    voxel = cfg.tsdf_voxel or med / 150.0
+    pos = depth[depth > 0]
+    trunc = cfg.depth_trunc or 1.5 * float(np.percentile(pos, 95))
+    vol = o3d.pipelines.integration.ScalableTSDFVolume(
+        voxel_length=voxel, sdf_trunc=cfg.tsdf_trunc * voxel,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+    fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
+    intr = o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy)
+    for i in range(n):
+        d = depth[i] if static is None else np.where(static[i], depth[i], 0).astype(np.float32)
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(rgb[i])), o3d.geometry.Image(np.ascontiguousarray(d)),
+            depth_scale=1.0, depth_trunc=trunc, convert_rgb_to_intensity=False)
+        vol.integrate(rgbd, intr, np.linalg.inv(c2w[i]))  # Open3D takes world-to-camera
+    mesh = vol.extract_triangle_mesh()
+    mesh.compute_vertex_normals()
+    return mesh
+
+
+def sample_mesh(mesh, n_points: int = 50000, seed: int = 0) -> np.ndarray:
+    """``[n_points, 3]`` points uniformly sampled on an Open3D mesh's surface."""
+    o3d = _open3d()
+    if len(mesh.triangles) == 0:
+        raise InputError("mesh has no triangles")
+    o3d.utility.random.seed(seed)
+    return np.asarray(mesh.sample_points_uniformly(n_points).points)
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric Chamfer distance: mean of the two mean nearest-neighbour distances."""
+    if len(a) == 0 or len(b) == 0:
+        raise InputError("Chamfer distance of an empty point set")
+    da, _ = cKDTree(b).query(a)
+    db, _ = cKDTree(a).query(b)
+    return float(0.5 * (da.mean() + db.mean()))

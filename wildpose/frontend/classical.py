@@ -1,0 +1,179 @@
+"""Weight-free implementations of the learned contracts.
+
+- :class:`DISFlowOperator`: OpenCV DIS optical flow at half working resolution, initialised
+  from the geometry-induced flow, with forward-backward and photometric confidence, pooled
+  to 1/8 resolution. It is recomputed when the induced flow has moved away from the flow it
+  was initialised with, so it follows the BA like the learned operator's iterations do.
+- :class:`ResidualMotionMasker`: a pixel is dynamic for edge (i, j) when the observed flow
+  disagrees with the rigid flow of the current poses and disparities by much more than the
+  edge's robust residual scale; spatially smoothed, re-estimated at every BA iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..geometry.projective import pixel_grid
+from .base import EdgeUpdate, Features, MotionMasker, UpdateOperator
+
+__all__ = ["DISConfig", "DISFlowOperator", "MaskConfig", "ResidualMotionMasker", "dis_flow"]
+
+_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+            "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+@dataclass
+class DISConfig:
+    """Settings of :class:`DISFlowOperator`."""
+
+    preset: str = "medium"
+    """OpenCV DIS preset: ultrafast, fast or medium."""
+    fb_sigma: float = 1.0
+    """Forward-backward error (half-res px) at which confidence falls to exp(-1)."""
+    photo_sigma: float = 0.08
+    """Photometric error (intensity in [0, 1]) at which confidence falls to exp(-1)."""
+    refresh_px: float = 0.75
+    """Recompute an edge's flow when the induced coordinates moved this far (1/8 px, mean)
+    from those its flow was initialised with."""
+    damping: float = 1e-3
+    """Constant disparity damping eta."""
+
+
+def _gray_half(image: Tensor) -> np.ndarray:
+    """[3, H, W] float in [0, 1] -> [H/2, W/2] uint8 grey (area averaged)."""
+    g = (0.299 * image[0] + 0.587 * image[1] + 0.114 * image[2])[None, None]
+    g = F.avg_pool2d(g, 2)[0, 0]
+    return (g.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+def dis_flow(dis, src: np.ndarray, dst: np.ndarray, init: np.ndarray | None) -> np.ndarray:
+    """Flow [H, W, 2] float32 from grey image ``src`` to ``dst`` (uint8 [H, W])."""
+    # OpenCV 4 needs the initial flow switched on; OpenCV 5 uses any flow passed in.
+    if hasattr(dis, "setUseInitialFlow"):
+        dis.setUseInitialFlow(init is not None)
+    if init is None:
+        return dis.calc(src, dst, None)
+    return dis.calc(src, dst, np.ascontiguousarray(init, dtype=np.float32))
+
+
+def _sample(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    h, w = flow.shape[:2]
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(img, gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+
+
+class DISFlowOperator(UpdateOperator):
+    """DIS flow refined from the induced flow; targets and confidence at 1/8 resolution."""
+
+    def __init__(self, config: DISConfig | None = None):
+        self.cfg = config or DISConfig()
+        if self.cfg.preset not in _PRESETS:
+            raise ValueError(f"unknown DIS preset {self.cfg.preset!r}; choose {sorted(_PRESETS)}")
+        self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.cfg.preset])
+
+    def encode(self, image: Tensor) -> Features:
+        return {"gray_half": torch.from_numpy(_gray_half(image))}
+
+    def init_edges(self, frames_i: Features, frames_j: Features) -> Features:
+        # Flows are computed lazily by the first update, initialised from the induced flow.
+        e = frames_i["gray_half"].shape[0]
+        hh, wh = frames_i["gray_half"].shape[1:]
+        empty = torch.zeros(e, hh // 4, wh // 4, 2)
+        return {"target": empty, "weight": empty.clone(), "init": empty.clone(),
+                "computed": torch.zeros(e, dtype=torch.bool)}
+
+    def update(self, frames_i: Features, frames_j: Features, state: Features, coords: Tensor,
+               valid: Tensor) -> tuple[EdgeUpdate, Features]:
+        c = coords.detach().cpu().float()
+        v = valid.cpu()
+        drift = ((c - state["init"]).norm(dim=-1) * v).sum((1, 2)) / v.sum((1, 2)).clamp(min=1)
+        stale = torch.nonzero(~state["computed"] | (drift > self.cfg.refresh_px)).flatten()
+        if stale.numel():
+            state = self._compute(frames_i, frames_j, c, stale, state)
+        dev, dt = coords.device, coords.dtype
+        upd = EdgeUpdate(target=state["target"].to(dev, dt), weight=state["weight"].to(dev, dt),
+                         damping=torch.full(coords.shape[:3], self.cfg.damping, device=dev, dtype=dt))
+        return upd, state
+
+    def _compute(self, frames_i, frames_j, coords8: Tensor, which: Tensor, state: Features) -> Features:
+        """DIS flows for edges ``which`` initialised from coords8 [E, h, w, 2] (1/8 px)."""
+        state = {k: v.clone() for k, v in state.items()}
+        target, weight, init = state["target"], state["weight"], state["init"]
+        h, w = coords8.shape[1:3]
+        grid8 = pixel_grid(h, w)
+        for e in which.tolist():
+            src = frames_i["gray_half"][e].numpy()
+            dst = frames_j["gray_half"][e].numpy()
+            flow8 = coords8[e] - grid8
+            init_half = 4 * F.interpolate(flow8.permute(2, 0, 1)[None], scale_factor=4,
+                                          mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
+            fwd = dis_flow(self._dis, src, dst, init_half.numpy())
+            bwd = dis_flow(self._dis, dst, src, -fwd)
+            conf = self._confidence(src, dst, fwd, bwd)
+            f8 = F.avg_pool2d(torch.from_numpy(fwd).permute(2, 0, 1)[None], 4)[0].permute(1, 2, 0) / 4
+            c8 = F.avg_pool2d(torch.from_numpy(conf)[None, None], 4)[0, 0]
+            target[e] = grid8 + f8
+            weight[e] = c8[..., None].expand(h, w, 2)
+            init[e] = coords8[e]
+        state["computed"][which] = True
+        return state
+
+    def _confidence(self, src, dst, fwd, bwd) -> np.ndarray:
+        """Per half-res pixel confidence in [0, 1] from forward-backward and photometric
+        consistency; 0 where the flow leaves the image."""
+        bwd_at = _sample(bwd, fwd)
+        fb = np.linalg.norm(fwd + bwd_at, axis=-1)
+        warped = _sample(dst.astype(np.float32) / 255, fwd)
+        photo = np.abs(src.astype(np.float32) / 255 - warped)
+        conf = np.exp(-(fb / self.cfg.fb_sigma) ** 2 - (photo / self.cfg.photo_sigma) ** 2)
+        return np.nan_to_num(conf, nan=0.0).astype(np.float32)
+
+
+@dataclass
+class MaskConfig:
+    """Settings of :class:`ResidualMotionMasker`."""
+
+    k_sigma: float = 3.0
+    """A residual of k_sigma robust standard deviations is half-way between static and moving."""
+    min_threshold: float = 0.5
+    """Floor of that half-way residual (1/8 px), so converged static edges are not split
+    by flow noise."""
+    sharpness: float = 4.0
+    """Exponent of the soft threshold M = 1 / (1 + (r / tau)^sharpness)."""
+    min_confidence: float = 0.3
+    """Pixels below this flow confidence do not enter the residual scale estimate."""
+
+
+class ResidualMotionMasker(MotionMasker):
+    """Motion mask from the disagreement of observed and rigid flow (1 = static)."""
+
+    def __init__(self, config: MaskConfig | None = None):
+        self.cfg = config or MaskConfig()
+
+    def mask(self, frames_i: Features, frames_j: Features, state: Features, update: EdgeUpdate,
+             coords: Tensor, valid: Tensor) -> Tensor:
+        res = (update.target - coords).norm(dim=-1)  # [E, h, w]
+        conf = update.weight.mean(-1)
+        # Spatial coherence: moving objects are regions, flow noise is not.
+        res = F.avg_pool2d(res[:, None], 3, stride=1, padding=1, count_include_pad=False)[:, 0]
+        trusted = (conf > self.cfg.min_confidence) & valid
+        sigma = _masked_median(res, trusted) * 1.4826
+        tau = (self.cfg.k_sigma * sigma).clamp(min=self.cfg.min_threshold)
+        m = 1.0 / (1.0 + (res / tau[:, None, None]) ** self.cfg.sharpness)
+        # Dilate the moving regions by one cell: object borders mix both motions.
+        return -F.max_pool2d(-m[:, None], 3, stride=1, padding=1)[:, 0]
+
+
+def _masked_median(x: Tensor, mask: Tensor) -> Tensor:
+    """Per-edge median of x [E, h, w] over mask; 0 for an edge with nothing in its mask."""
+    flat = torch.where(mask, x, torch.full_like(x, float("nan"))).flatten(1)
+    med = torch.nanmedian(flat, dim=1).values
+    return torch.nan_to_num(med, nan=0.0)

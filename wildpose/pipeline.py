@@ -1,0 +1,165 @@
+"""The pose stage end to end: frames in, a pose-stage output folder (docs/formats.md) out."""
+
+from __future__ import annotations
+
+import logging
+import platform
+import sys
+import time
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import __version__
+from .errors import InputError, OutputExistsError
+from .frontend.base import DepthPrior, MotionMasker, UpdateOperator
+from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, ResidualMotionMasker
+from .io import (Calibration, FileDepthPrior, FrameSource, OutputFolder, PoseResult, Preprocessor,
+                 frames_from_arrays, open_source, write_pose_outputs)
+from .tracker.config import TrackerConfig
+from .tracker.tracker import Tracker, TrackResult
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PoseConfig", "run_pose", "estimate_poses"]
+
+
+@dataclass
+class PoseConfig:
+    """Settings of the pose stage."""
+
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    frontend: str = "classical"
+    """"classical" (weight-free: DIS flow + geometric motion masks) or "learned"."""
+    weights: str | None = None
+    """wildpose_v0.pth, for the learned frontend."""
+    backbone: str | None = None
+    """MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth, for the learned frontend."""
+    device: str = "cpu"
+    target_area: int = 384 * 512
+    """Working resolution: H * W about this, aspect kept."""
+    dis: DISConfig = field(default_factory=DISConfig)
+    mask: MaskConfig = field(default_factory=MaskConfig)
+
+
+def _frontend(cfg: PoseConfig) -> tuple[UpdateOperator, MotionMasker, int]:
+    if cfg.frontend == "classical":
+        return DISFlowOperator(cfg.dis), ResidualMotionMasker(cfg.mask), 8
+    if cfg.frontend == "learned":
+        if not cfg.weights or not cfg.backbone:
+            raise InputError("the learned frontend needs --weights (wildpose_v0.pth) and "
+                             "--backbone (the MASt3R checkpoint)")
+        from .frontend.learned import build_learned_frontend
+
+        operator, masker = build_learned_frontend(cfg.weights, cfg.backbone, device=cfg.device)
+        return operator, masker, 16
+    raise InputError(f"unknown frontend {cfg.frontend!r}; choose classical or learned")
+
+
+def _as_source(frames, timestamps) -> FrameSource:
+    if isinstance(frames, FrameSource):
+        return frames
+    if isinstance(frames, (str, Path)):
+        return open_source(frames)
+    if isinstance(frames, np.ndarray) or isinstance(frames, (list, tuple)):
+        return frames_from_arrays(frames, timestamps)
+    if isinstance(frames, Iterable):
+        # A one-shot iterator: the filler needs a second pass, so keep the frames.
+        return frames_from_arrays(list(frames), timestamps)
+    raise InputError(f"frames must be a path, a FrameSource or images, got {type(frames).__name__}")
+
+
+def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig | None = None,
+                   depth_prior: str | Path | DepthPrior | None = None, depth_scale: float | None = None,
+                   progress: bool = True) -> tuple[TrackResult, Preprocessor]:
+    """Run the tracker over ``source`` (two passes: tracking, then the filler)."""
+    cfg = config or PoseConfig()
+    source.check_min_frames(2)
+    operator, masker, multiple = _frontend(cfg)
+    pre = Preprocessor(calib, source.input_size, target_area=cfg.target_area, multiple=multiple)
+    if isinstance(depth_prior, (str, Path)):
+        depth_prior = FileDepthPrior(depth_prior, pre, source=source, scale=depth_scale)
+    tracker = Tracker(pre.intrinsics, pre.working_size, operator, masker, depth_prior, cfg.tracker)
+    bar = _progress(progress, len(source), "tracking")
+    for frame in source:
+        tracker.track(frame.index, frame.timestamp, pre(frame.rgb))
+        bar.update(1)
+        bar.set_postfix(keyframes=len(tracker.store), refresh=False)
+    bar.close()
+    bar = _progress(progress, len(source), "filling")
+
+    def again():
+        for frame in source:
+            bar.update(1)
+            yield frame.index, frame.timestamp, pre(frame.rgb)
+
+    result = tracker.finish(again())
+    bar.close()
+    return result, pre
+
+
+def _progress(enabled: bool, total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr,
+                dynamic_ncols=True)
+
+
+def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,
+             config: PoseConfig | None = None, overwrite: bool = False,
+             depth_prior: str | Path | DepthPrior | None = None,
+             depth_scale: float | None = None, progress: bool = True) -> Path:
+    """Estimate poses and motion masks for a video and write the pose-stage folder.
+
+    Args:
+        frames: a video / image-folder / TUM-folder path, a :class:`FrameSource`, or RGB
+            uint8 images [H, W, 3] (a list, an array, or any iterable).
+        intrinsics: (fx, fy, cx, cy) at the input resolution, or a :class:`Calibration`.
+        out_dir: output folder (written atomically; refused if it exists unless overwrite).
+        timestamps: per-frame seconds for image inputs (default: indices).
+        distortion: OpenCV coefficients (k1 k2 p1 p2 [k3]); frames are undistorted.
+        depth_prior: folder of per-frame depth maps (or a DepthPrior).
+    Returns:
+        The output folder.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise OutputExistsError(f"output folder {out_dir} exists; choose another path or "
+                                "pass overwrite (--overwrite)")
+    cfg = config or PoseConfig()
+    source = _as_source(frames, timestamps)
+    calib = intrinsics if isinstance(intrinsics, Calibration) else Calibration(
+        np.asarray(intrinsics, dtype=np.float64).reshape(-1),
+        None if distortion is None else np.asarray(distortion, dtype=np.float64))
+    t = time.perf_counter()
+    result, pre = estimate_poses(source, calib, cfg, depth_prior, depth_scale, progress)
+    elapsed = time.perf_counter() - t
+
+    def dynamic_masks():
+        for k, f in enumerate(result.frame_indices):
+            yield int(f), pre.to_input_resolution(result.static_prob[k].astype(np.float32)) < 0.5
+
+    run_info = {
+        "input": source.describe(),
+        "config": asdict(cfg),
+        "preprocessing": pre.describe(),
+        "versions": {"wildpose": __version__, "torch": torch.__version__,
+                     "numpy": np.__version__, "python": platform.python_version()},
+        "timings_s": {"total": elapsed, **result.timings},
+        "counts": {"frames": int(len(result.c2w)), "keyframes": int(len(result.keyframe_positions)),
+                   "edges": int(len(result.edge_ii)), **result.counts},
+        "fps": len(result.c2w) / max(elapsed, 1e-9),
+    }
+    pose = PoseResult(
+        c2w=result.c2w, frame_indices=result.frame_indices, timestamps=result.timestamps,
+        keyframe_indices=result.keyframe_positions, intrinsics=pre.intrinsics,
+        intrinsics_input=pre.intrinsics_input, image_size=pre.working_size,
+        input_size=pre.input_size, keyframe_disps=result.keyframe_disps,
+        static_prob=result.static_prob, edge_ii=result.edge_ii, edge_jj=result.edge_jj,
+        edge_masks=result.edge_masks, dynamic_masks_input_res=dynamic_masks(), run_info=run_info)
+    with OutputFolder(out_dir, overwrite=overwrite) as tmp:
+        write_pose_outputs(tmp, pose)
+    return out_dir

@@ -1,0 +1,58 @@
+"""Tracker settings. Distances and thresholds are in 1/8-resolution pixels."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..ba import BAConfig
+
+
+@dataclass
+class TrackerConfig:
+    """Defaults follow the WildPose release (anchors.md) where the weight-free frontend
+    behaves the same; iteration counts are lower because its flow targets do not need the
+    learned operator's recurrent refinement."""
+
+    motion_thresh: float = 2.4
+    """Median flow from the last keyframe that makes a frame a keyframe candidate."""
+    warmup: int = 8
+    """Keyframes collected before the first BA."""
+    keyframe_thresh: float = 3.0
+    """Frame distance below which the second-newest keyframe is redundant and removed."""
+    window: int = 25
+    """Keyframes in the sliding window of the frontend BA."""
+    radius: int = 2
+    nms: int = 1
+    frontend_thresh: float = 16.0
+    max_factors: int = 48
+    """Maximum number of new directed edges per new keyframe."""
+    max_age: int = 25
+    """Edges seen by this many updates and leaving the window are dropped."""
+    iters_new: int = 2
+    """Update + BA rounds after adding a keyframe, and again after the redundancy check."""
+    warmup_iters: int = 6
+    backend_every: int = 20
+    """Periodic global BA every this many new keyframes (0 = off)."""
+    backend_iters: int = 2
+    backend_radius: int = 1
+    backend_nms: int = 5
+    backend_thresh: float = 25.0
+    loop_closure: bool = True
+    loop_every: int = 4
+    """Loop detection every this many keyframes."""
+    loop_min_gap: int = 20
+    """Minimum keyframe-count gap between the ends of a loop edge."""
+    loop_thresh: float = 25.0
+    loop_radius: int = 1
+    loop_nms: int = 10
+    loop_min_confidence: float = 0.35
+    """A loop edge is kept only if its mean flow confidence reaches this."""
+    loop_iters: int = 2
+    final_iters: tuple[int, int] = (7, 12)
+    """Final global BA: two rounds (edges rebuilt in between), prior off."""
+    filler_iters: int = 4
+    beta: float = 0.3
+    use_masks: bool = True
+    """Multiply BA weights by the per-edge motion masks (off: the ablation baseline)."""
+    frontend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=2, lm=1e-4, ep=0.1))
+    backend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=2, lm=1e-5, ep=1e-2))

@@ -1,0 +1,140 @@
+"""Trajectory filler: a pose and a static-probability map for every input frame.
+
+Each non-keyframe starts from the SE3 interpolation of its neighbouring keyframes (by
+timestamp) and is refined by motion-only BA on edges from those keyframes, whose
+disparities are known; the edges' motion masks, splatted to the frame where the observed
+flow lands, give its static probability.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..ba import bundle_adjust
+from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul, se3_to_matrix
+from ..geometry.projective import projective_transform
+
+BATCH = 32
+
+
+def interpolate_pose(p0: Tensor, p1: Tensor, alpha: Tensor) -> Tensor:
+    """SE3 [B, 7] on the geodesic from p0 to p1 (both [B, 7]) at fractions alpha [B]."""
+    delta = se3_log(se3_mul(p1, se3_inv(p0)))
+    return se3_mul(se3_exp(alpha[:, None] * delta), p0)
+
+
+def splat_dynamic(masks: Tensor, targets: Tensor, h: int, w: int, frame: Tensor, n: int) -> Tensor:
+    """Static probability [n, h, w] of target frames from edge masks [E, h, w] (1 = static)
+    of the source pixels, moved to where their observed flow ``targets`` [E, h, w, 2] lands
+    in target frame ``frame[e]``; a cell takes the most dynamic value landing on it."""
+    u = targets[..., 0].round().long()
+    v = targets[..., 1].round().long()
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    flat = (frame[:, None, None] * (h * w) + v.clamp(0, h - 1) * w + u.clamp(0, w - 1))[inside]
+    dyn = torch.zeros(n * h * w).scatter_reduce(0, flat, (1 - masks)[inside], "amax")
+    dyn = dyn.reshape(n, 1, h, w)
+    # Forward splatting leaves holes inside moving regions: close them.
+    dyn = -F.max_pool2d(-F.max_pool2d(dyn, 3, 1, 1), 3, 1, 1)
+    return 1 - dyn[:, 0]
+
+
+def fill_trajectory(tracker, frames_again, static: bool):
+    """Returns (c2w [N, 4, 4], static_prob [N, h, w]) in the order of ``tracker.frames``."""
+    store, h, w = tracker.store, tracker.h, tracker.w
+    n_all = len(tracker.frames)
+    order = {f: k for k, (f, _) in enumerate(tracker.frames)}
+    c2w = np.tile(np.eye(4), (n_all, 1, 1))
+    static_prob = np.ones((n_all, h, w), dtype=np.float32)
+    if static or len(store) == 0:
+        return c2w, static_prob
+
+    kf_frames = np.array(store.frame_index)
+    kf_ts = np.array(store.timestamp)
+    kf_c2w = se3_to_matrix(se3_inv(store.poses)).double().numpy()
+    kf_static = _keyframe_static(tracker)
+    for k, f in enumerate(kf_frames):
+        c2w[order[f]] = kf_c2w[k]
+        static_prob[order[f]] = kf_static[k]
+
+    kf_set = set(kf_frames.tolist())
+    batch = []
+    for frame_index, timestamp, image in frames_again:
+        if frame_index in kf_set or frame_index not in order:
+            continue
+        batch.append((frame_index, timestamp, image))
+        if len(batch) == BATCH:
+            _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob)
+            batch = []
+    if batch:
+        _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob)
+    return c2w, static_prob
+
+
+def _keyframe_static(tracker) -> np.ndarray:
+    """Mean over each keyframe's out-edges of the final motion masks (1 where none)."""
+    n = len(tracker.store)
+    out = np.ones((n, tracker.h, tracker.w), dtype=np.float32)
+    if not hasattr(tracker, "global_edges") or tracker.global_edges[2] is None:
+        return out
+    ii, _, masks = tracker.global_edges
+    s = torch.zeros(n, tracker.h, tracker.w).index_add(0, ii, masks.float())
+    c = torch.zeros(n).index_add(0, ii, torch.ones(ii.numel()))
+    has = c > 0
+    out[has.numpy()] = (s[has] / c[has][:, None, None]).numpy()
+    return out
+
+
+def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
+    from .tracker import _to_tensor_image
+
+    store, cfg = tracker.store, tracker.cfg
+    nk = len(store)
+    # Neighbouring keyframes of each frame (by input index).
+    nb = []
+    for f, t, _ in batch:
+        k1 = int(np.searchsorted(kf_frames, f))
+        nb.append([k for k in (k1 - 1, k1) if 0 <= k < nk])
+    used = sorted({k for ks in nb for k in ks})
+    loc = {k: a for a, k in enumerate(used)}
+    nu, nbatch = len(used), len(batch)
+
+    # Initial poses: interpolation between the neighbours by timestamp.
+    p0 = torch.stack([store.poses[ks[0]] for ks in nb])
+    p1 = torch.stack([store.poses[ks[-1]] for ks in nb])
+    alpha = []
+    for (f, t, _), ks in zip(batch, nb):
+        t0, t1 = kf_ts[ks[0]], kf_ts[ks[-1]]
+        alpha.append(0.0 if t1 == t0 else float(np.clip((t - t0) / (t1 - t0), 0, 1)))
+    init = interpolate_pose(p0, p1, torch.tensor(alpha, dtype=p0.dtype))
+    poses = torch.cat([store.poses[used], init])
+    disps = torch.cat([store.disps[used], torch.ones(nbatch, tracker.h, tracker.w)])
+
+    feats = [tracker.operator.encode(_to_tensor_image(img)) for _, _, img in batch]
+    for fe, (_, _, img) in zip(feats, batch):
+        fe.update(tracker.masker.encode(_to_tensor_image(img)))
+    src = [k for ks in nb for k in ks]
+    dst = [b for b, ks in enumerate(nb) for _ in ks]
+    fi = {name: torch.stack([store.features[name][k] for k in src]) for name in store.features}
+    fj = {name: torch.stack([feats[b][name] for b in dst]) for name in feats[0]}
+    ii = torch.tensor([loc[k] for k in src])
+    jj = torch.tensor(dst) + nu
+    op = tracker.operator.init_edges(fi, fj)
+    mk = tracker.masker.init_edges(fi, fj)
+    masks = upd = None
+    for _ in range(cfg.filler_iters):
+        proj = projective_transform(poses, disps, store.intrinsics, ii, jj)
+        upd, op = tracker.operator.update(fi, fj, op, proj.coords, proj.valid)
+        masks = (tracker.masker.mask(fi, fj, mk, upd, proj.coords, proj.valid) if cfg.use_masks
+                 else torch.ones_like(upd.weight[..., 0]))
+        eta = torch.ones_like(disps)
+        poses, _ = bundle_adjust(poses, disps, store.intrinsics, upd.target,
+                                 upd.weight * masks[..., None], eta, ii, jj, t0=nu,
+                                 motion_only=True, config=cfg.backend_ba)
+    probs = splat_dynamic(masks, upd.target, tracker.h, tracker.w, jj - nu, nbatch)
+    mats = se3_to_matrix(se3_inv(poses[nu:])).double().numpy()
+    for b, (f, _, _) in enumerate(batch):
+        c2w[order[f]] = mats[b]
+        static_prob[order[f]] = probs[b].numpy()

@@ -1,0 +1,39 @@
+"""Motion filter: a frame becomes a keyframe candidate once it has moved enough."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+class MotionFilter:
+    """Median DIS flow magnitude from the last keyframe, in 1/8-res pixels.
+
+    The median (rather than DROID's mean) keeps independently moving objects that cover less
+    than half the image from triggering keyframes on their own.
+    """
+
+    def __init__(self, thresh: float):
+        self.thresh = thresh
+        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        self._last: np.ndarray | None = None
+        self.last_motion = 0.0
+
+    @staticmethod
+    def _small(image: np.ndarray) -> np.ndarray:
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        return cv2.resize(gray, (image.shape[1] // 4, image.shape[0] // 4), interpolation=cv2.INTER_AREA)
+
+    def check(self, image: np.ndarray) -> bool:
+        """True when ``image`` (working-res RGB uint8) moved past the threshold from the last
+        keyframe (or is the first frame)."""
+        small = self._small(image)
+        if self._last is None:
+            return True
+        flow = self._dis.calc(self._last, small, None)
+        # quarter-res pixels -> 1/8-res pixels
+        self.last_motion = float(np.median(np.linalg.norm(flow, axis=-1))) / 2
+        return self.last_motion > self.thresh
+
+    def set_keyframe(self, image: np.ndarray) -> None:
+        self._last = self._small(image)

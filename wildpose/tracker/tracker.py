@@ -1,0 +1,393 @@
+"""The online tracker: motion filter, keyframes, frame graph, sliding-window BA, loop
+closure, periodic and final global BA (WildPose paper, "Inference").
+
+Frames arrive one at a time (``track``); ``finish`` runs the final global BA without the
+depth prior and the trajectory filler over a second pass of the frames, so memory grows
+with the number of keyframes, not with the video length.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..ba import BAConfig, bundle_adjust
+from ..frontend.base import DepthPrior, MotionMasker, UpdateOperator
+from ..geometry.lie import se3_to_matrix, se3_inv
+from ..geometry.projective import projective_transform
+from .config import TrackerConfig
+from .edges import frame_distance, proximity_edges
+from .filler import fill_trajectory
+from .graph import FrameGraph
+from .keyframes import KeyframeStore
+from .motion_filter import MotionFilter
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrackResult:
+    """Everything the tracker estimated. Frames are in input order; keyframe positions
+    index into them. Maps are at 1/8 of the working resolution."""
+
+    c2w: np.ndarray  # [N, 4, 4] camera-to-world, OpenCV axes
+    frame_indices: np.ndarray  # [N]
+    timestamps: np.ndarray  # [N]
+    keyframe_positions: np.ndarray  # [K]
+    keyframe_disps: np.ndarray  # [K, h, w]
+    static_prob: np.ndarray  # [N, h, w], 1 = static
+    edge_ii: np.ndarray  # [E] keyframe positions (0..K-1)
+    edge_jj: np.ndarray
+    edge_masks: np.ndarray  # [E, h, w]
+    counts: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+
+def intrinsics_eighth(intrinsics: Tensor) -> Tensor:
+    """Intrinsics [4] of the 1/8-resolution maps (pixel-centre convention)."""
+    fx, fy, cx, cy = intrinsics.unbind(-1)
+    return torch.stack([fx / 8, fy / 8, (cx + 0.5) / 8 - 0.5, (cy + 0.5) / 8 - 0.5])
+
+
+def _to_tensor_image(image: np.ndarray) -> Tensor:
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255
+
+
+def prior_disparity(depth: Tensor, h: int, w: int) -> Tensor:
+    """1/8-res disparity [h, w] from a working-res depth map (0 / non-finite = unknown):
+    the mean disparity of each 8x8 block's valid pixels, 0 where a block has none."""
+    d = torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth))
+    inv = torch.where(d > 0, 1.0 / d.clamp(min=1e-6), torch.zeros_like(d))
+    blocks_inv = inv[: h * 8, : w * 8].reshape(h, 8, w, 8)
+    cnt = (blocks_inv > 0).float().sum((1, 3))
+    return torch.where(cnt > 16, blocks_inv.sum((1, 3)) / cnt.clamp(min=1), torch.zeros(h, w))
+
+
+class Tracker:
+    """WildPose inference over one video.
+
+    Args:
+        intrinsics: [4] (fx, fy, cx, cy) at the working resolution.
+        image_size: working (H, W), multiples of 8.
+        operator, masker: the frontend (weight-free or learned).
+        depth_prior: optional provider of metric depth per frame.
+    """
+
+    def __init__(self, intrinsics, image_size: tuple[int, int], operator: UpdateOperator,
+                 masker: MotionMasker, depth_prior: DepthPrior | None = None,
+                 config: TrackerConfig | None = None):
+        self.cfg = config or TrackerConfig()
+        H, W = image_size
+        if H % 8 or W % 8:
+            raise ValueError(f"working size {image_size} must be a multiple of 8")
+        self.h, self.w = H // 8, W // 8
+        self.K8 = intrinsics_eighth(torch.as_tensor(intrinsics, dtype=torch.float32))
+        self.store = KeyframeStore(self.h, self.w, self.K8)
+        self.graph = FrameGraph()
+        self.operator, self.masker, self.depth_prior = operator, masker, depth_prior
+        self.filter = MotionFilter(self.cfg.motion_thresh)
+        self.initialized = False
+        self.frames: list[tuple[int, float]] = []
+        self.pair_state: dict[tuple[int, int], tuple[dict, dict]] = {}
+        self.loop_pairs: set[tuple[int, int]] = set()  # input frame indices (i, j), both ways
+        self.counts = {"keyframes_added": 0, "keyframes_removed": 0, "loop_edges": 0,
+                       "loop_closures": 0, "global_ba": 0}
+        self.timings: dict[str, float] = {}
+        self._since_backend = 0
+
+    # ------------------------------------------------------------------ public API
+    def track(self, frame_index: int, timestamp: float, image: np.ndarray) -> None:
+        """Feed one working-resolution RGB frame [H, W, 3] uint8."""
+        self.frames.append((int(frame_index), float(timestamp)))
+        with self._timer("motion_filter"):
+            moved = self.filter.check(image)
+        if not moved:
+            return
+        self.filter.set_keyframe(image)
+        self._add_keyframe(frame_index, timestamp, image)
+        if not self.initialized:
+            if len(self.store) >= self.cfg.warmup:
+                self._initialize()
+            return
+        self._frontend_step()
+        n = len(self.store)
+        if self.cfg.loop_closure and n % self.cfg.loop_every == 0:
+            self._close_loops()
+        self._since_backend += 1
+        if self.cfg.backend_every and self._since_backend >= self.cfg.backend_every:
+            self._since_backend = 0
+            self._global_ba(self.cfg.backend_iters, use_prior=True)
+
+    def finish(self, frames_again) -> TrackResult:
+        """Final global BA (prior off) and the trajectory filler. ``frames_again`` iterates
+        over the same frames once more as (frame_index, timestamp, working image)."""
+        n = len(self.store)
+        static = n < 2
+        if not static and not self.initialized:
+            self._initialize()
+        if static:
+            log.warning("the camera never moved enough to make a second keyframe: every pose is "
+                        "the identity")
+        else:
+            first, second = self.cfg.final_iters
+            self._global_ba(first, use_prior=False)
+            self._global_ba(second, use_prior=False)
+        with self._timer("filler"):
+            filled = fill_trajectory(self, frames_again, static)
+        return self._result(*filled)
+
+    # ------------------------------------------------------------------ keyframes
+    def _add_keyframe(self, frame_index, timestamp, image):
+        img = _to_tensor_image(image)
+        with self._timer("encode"):
+            feats = self.operator.encode(img)
+            feats.update(self.masker.encode(img))
+        prior = None
+        if self.depth_prior is not None:
+            depth = self.depth_prior.depth(frame_index, img)
+            if depth is not None:
+                prior = prior_disparity(depth.float().cpu(), self.h, self.w)
+        n = len(self.store)
+        if prior is not None and (prior > 0).any():
+            disp = torch.where(prior > 0, prior, prior[prior > 0].median())
+        elif n:
+            disp = torch.full((self.h, self.w), float(self.store.disps[-3:].median()))
+        else:
+            disp = None
+        pose = self.store.poses[-1] if n else None
+        self.store.append(frame_index, timestamp, feats, pose=pose, disp=disp, prior=prior)
+        self.counts["keyframes_added"] += 1
+
+    def _initialize(self):
+        n = len(self.store)
+        pairs = [(i, j) for i in range(n) for j in range(n) if i != j and abs(i - j) <= 3]
+        self._add_edges(pairs)
+        self._rounds(self.cfg.warmup_iters, t0=1)
+        extra = proximity_edges(self.store.poses, self.store.disps, self.K8, range(n), range(n),
+                                self.cfg.radius, 2, self.cfg.frontend_thresh, self.cfg.beta,
+                                self.cfg.max_factors, self._existing())
+        self._add_edges(extra)
+        self._rounds(self.cfg.warmup_iters, t0=1)
+        self.initialized = True
+
+    def _frontend_step(self):
+        cfg = self.cfg
+        t = len(self.store) - 1
+        lo = max(0, t - cfg.window)
+        old = (torch.minimum(self.graph.ii, self.graph.jj) < lo) & (self.graph.age > cfg.max_age)
+        self.graph.keep(~old)
+        new = proximity_edges(self.store.poses, self.store.disps, self.K8, range(t, t + 1),
+                              range(lo, t + 1), cfg.radius, cfg.nms, cfg.frontend_thresh,
+                              cfg.beta, cfg.max_factors, self._existing())
+        self._add_edges(new)
+        t0 = max(1, t - cfg.window)
+        self._rounds(cfg.iters_new, t0=t0)
+        if t >= 3:
+            d = frame_distance(self.store.poses, self.store.disps, self.K8,
+                               torch.tensor([t - 2]), torch.tensor([t - 1]), cfg.beta)
+            if float(d) < cfg.keyframe_thresh:
+                self.graph.remove_keyframe(t - 1)
+                self.store.remove(t - 1)
+                self.counts["keyframes_removed"] += 1
+                return
+        self._rounds(cfg.iters_new, t0=t0)
+
+    # ------------------------------------------------------------------ graph
+    def _existing(self) -> set[tuple[int, int]]:
+        return set(zip(self.graph.ii.tolist(), self.graph.jj.tolist()))
+
+    def _edge_states(self, pairs: list[tuple[int, int]]):
+        """Operator and masker state for edges (positions), reusing what earlier graphs
+        computed for the same pair of frames."""
+        fidx = self.store.frame_index
+        missing = [p for p in pairs if (fidx[p[0]], fidx[p[1]]) not in self.pair_state]
+        if missing:
+            ii = torch.tensor([p[0] for p in missing])
+            jj = torch.tensor([p[1] for p in missing])
+            fi, fj = self.store.edge_features(ii), self.store.edge_features(jj)
+            st = self.operator.init_edges(fi, fj)
+            ms = self.masker.init_edges(fi, fj)
+            for k, (i, j) in enumerate(missing):
+                self.pair_state[(fidx[i], fidx[j])] = ({a: v[k] for a, v in st.items()},
+                                                      {a: v[k] for a, v in ms.items()})
+        states = [self.pair_state[(fidx[i], fidx[j])] for i, j in pairs]
+        op = {k: torch.stack([s[0][k] for s in states]) for k in states[0][0]}
+        mk = {k: torch.stack([s[1][k] for s in states]) for k in states[0][1]}
+        return op, mk
+
+    def _add_edges(self, pairs: list[tuple[int, int]]):
+        pairs = [p for p in pairs if p[0] != p[1]]
+        if not pairs:
+            return
+        op, mk = self._edge_states(pairs)
+        self.graph.add(torch.tensor([p[0] for p in pairs]), torch.tensor([p[1] for p in pairs]), op, mk)
+
+    def _remember(self, ii: Tensor, jj: Tensor, op: dict, mk: dict):
+        fidx = self.store.frame_index
+        for k, (i, j) in enumerate(zip(ii.tolist(), jj.tolist())):
+            self.pair_state[(fidx[i], fidx[j])] = ({a: v[k] for a, v in op.items()},
+                                                  {a: v[k] for a, v in mk.items()})
+
+    # ------------------------------------------------------------------ optimisation
+    def _iterate(self, ii: Tensor, jj: Tensor, op: dict, mk: dict, t0: int, ba: BAConfig,
+                 use_prior: bool, motion_only: bool = False):
+        """One operator update + motion masks + BA over the frames the edges touch.
+        Returns the new operator state, the masks [E, h, w] and the update."""
+        store = self.store
+        with self._timer("operator"):
+            proj = projective_transform(store.poses, store.disps, self.K8, ii, jj)
+            fi, fj = store.edge_features(ii), store.edge_features(jj)
+            upd, op = self.operator.update(fi, fj, op, proj.coords, proj.valid)
+            if self.cfg.use_masks:
+                masks = self.masker.mask(fi, fj, mk, upd, proj.coords, proj.valid)
+            else:
+                masks = torch.ones_like(upd.weight[..., 0])
+        with self._timer("ba"):
+            frames, local = torch.unique(torch.cat([ii, jj]), return_inverse=True)
+            li, lj = local[: ii.numel()], local[ii.numel():]
+            nl = frames.numel()
+            eta = torch.zeros(nl, self.h, self.w).index_add(0, li, upd.damping)
+            cnt = torch.zeros(nl).index_add(0, li, torch.ones(li.numel()))
+            eta = torch.where(cnt[:, None, None] > 0, eta / cnt.clamp(min=1)[:, None, None],
+                              torch.ones_like(eta))
+            prior = store.prior[frames] if use_prior and bool((store.prior[frames] > 0).any()) else None
+            poses, disps = bundle_adjust(store.poses[frames], store.disps[frames], self.K8,
+                                         upd.target, upd.weight * masks[..., None], eta, li, lj,
+                                         t0=int((frames < t0).sum()), prior=prior,
+                                         motion_only=motion_only, config=ba)
+            store.poses = store.poses.index_copy(0, frames, poses)
+            store.disps = store.disps.index_copy(0, frames, disps)
+        return op, masks, upd
+
+    def _rounds(self, iters: int, t0: int, ba: BAConfig | None = None, use_prior: bool = True):
+        """Update rounds over the current graph."""
+        if len(self.graph) == 0:
+            return None
+        g = self.graph
+        masks = None
+        for _ in range(iters):
+            g.state, masks, _ = self._iterate(g.ii, g.jj, g.state, g.mask_state, t0,
+                                              ba or self.cfg.frontend_ba, use_prior)
+            g.age += 1
+        self._remember(g.ii, g.jj, g.state, g.mask_state)
+        self.last_masks = masks
+        return masks
+
+    def _close_loops(self):
+        """Edges between active and past keyframes that the current estimate says overlap
+        and the flow confirms; optimised on their own graph with the past held fixed."""
+        cfg = self.cfg
+        n = len(self.store)
+        lo = max(0, n - cfg.window)
+        fidx = self.store.frame_index
+        cand = [(i, j) for i in range(lo, n) for j in range(0, lo) if i - j >= cfg.loop_min_gap
+                and (fidx[i], fidx[j]) not in self.loop_pairs]
+        if not cand:
+            return
+        with self._timer("loop_closure"):
+            ii = torch.tensor([c[0] for c in cand])
+            jj = torch.tensor([c[1] for c in cand])
+            dist = frame_distance(self.store.poses, self.store.disps, self.K8, ii, jj, cfg.beta)
+            chosen: list[tuple[int, int]] = []
+            for k in torch.argsort(dist).tolist():
+                if float(dist[k]) > cfg.loop_thresh or len(chosen) >= 8:
+                    break
+                i, j = cand[k]
+                if any(abs(i - a) <= cfg.loop_nms and abs(j - b) <= cfg.loop_nms for a, b in chosen):
+                    continue
+                chosen.append((i, j))
+            if not chosen:
+                return
+            pairs = [p for c in chosen for p in (c, c[::-1])]
+            op, mk = self._edge_states(pairs)
+            li = torch.tensor([p[0] for p in pairs])
+            lj = torch.tensor([p[1] for p in pairs])
+            # One update gives the flows; keep pairs whose flow is confident both ways.
+            proj = projective_transform(self.store.poses, self.store.disps, self.K8, li, lj)
+            upd, op = self.operator.update(self.store.edge_features(li), self.store.edge_features(lj),
+                                           op, proj.coords, proj.valid)
+            self._remember(li, lj, op, mk)
+            conf = upd.weight.mean((1, 2, 3)).reshape(-1, 2).min(-1).values
+            good = [chosen[k] for k in range(len(chosen)) if float(conf[k]) >= cfg.loop_min_confidence]
+            if not good:
+                return
+            for i, j in good:
+                self.loop_pairs.add((fidx[i], fidx[j]))
+                self.loop_pairs.add((fidx[j], fidx[i]))
+            self.counts["loop_edges"] += 2 * len(good)
+            self.counts["loop_closures"] += 1
+            lpairs = [p for c in good for p in (c, c[::-1])]
+            window = [(i, j) for i, j in zip(self.graph.ii.tolist(), self.graph.jj.tolist())
+                      if min(i, j) >= lo]
+            # The past ends of the loop edges lie before t0: held fixed, they pull the window.
+            self._optimise_pairs(lpairs + window, cfg.loop_iters, t0=lo, ba=cfg.backend_ba,
+                                 use_prior=True)
+
+    def _optimise_pairs(self, pairs, iters, t0, ba, use_prior):
+        """Rounds over an ad-hoc graph of position pairs; poses before t0 are fixed."""
+        pairs = sorted(set(pairs))
+        op, mk = self._edge_states(pairs)
+        ii = torch.tensor([p[0] for p in pairs])
+        jj = torch.tensor([p[1] for p in pairs])
+        masks = None
+        for _ in range(iters):
+            op, masks, _ = self._iterate(ii, jj, op, mk, t0, ba, use_prior)
+        self._remember(ii, jj, op, mk)
+        return ii, jj, masks
+
+    def _global_ba(self, iters: int, use_prior: bool):
+        cfg = self.cfg
+        n = len(self.store)
+        if n < 2:
+            return
+        with self._timer("global_ba"):
+            pairs = proximity_edges(self.store.poses, self.store.disps, self.K8, range(n), range(n),
+                                    cfg.backend_radius, cfg.backend_nms, cfg.backend_thresh,
+                                    cfg.beta, 10 * n, set())
+            pos = {f: k for k, f in enumerate(self.store.frame_index)}
+            pairs += [(pos[a], pos[b]) for a, b in self.loop_pairs if a in pos and b in pos]
+            pairs += list(self._existing())
+            self.global_edges = self._optimise_pairs(pairs, iters, t0=1, ba=cfg.backend_ba,
+                                                     use_prior=use_prior)
+        self.counts["global_ba"] += 1
+
+    # ------------------------------------------------------------------ output
+    def _result(self, c2w_all, static_all) -> TrackResult:
+        store = self.store
+        fidx = np.array([f for f, _ in self.frames])
+        ts = np.array([t for _, t in self.frames])
+        order = np.argsort(fidx, kind="stable")
+        pos = {f: k for k, f in enumerate(fidx[order])}
+        kf_pos = np.array([pos[f] for f in store.frame_index], dtype=np.int64)
+        if hasattr(self, "global_edges"):
+            ii, jj, masks = self.global_edges
+        else:
+            ii = jj = torch.zeros(0, dtype=torch.long)
+            masks = torch.zeros(0, self.h, self.w)
+        return TrackResult(
+            c2w=c2w_all[order], frame_indices=fidx[order], timestamps=ts[order],
+            keyframe_positions=kf_pos, keyframe_disps=store.disps.numpy().copy(),
+            static_prob=static_all[order], edge_ii=ii.numpy(), edge_jj=jj.numpy(),
+            edge_masks=masks.numpy().astype(np.float16), counts=dict(self.counts),
+            timings=dict(self.timings))
+
+    def keyframe_c2w(self) -> np.ndarray:
+        return se3_to_matrix(se3_inv(self.store.poses)).double().numpy()
+
+    class _Timer:
+        def __init__(self, timings, name):
+            self.timings, self.name = timings, name
+
+        def __enter__(self):
+            self.t = time.perf_counter()
+
+        def __exit__(self, *exc):
+            self.timings[self.name] = self.timings.get(self.name, 0.0) + time.perf_counter() - self.t
+
+    def _timer(self, name):
+        return Tracker._Timer(self.timings, name)
