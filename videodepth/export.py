@@ -142,9 +142,6 @@ def write_mesh(path: str | Path, mesh) -> None:
                 np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None))
         elif not o3d.io.write_triangle_mesh(str(tmp), mesh, write_vertex_colors=True):
             raise OSError(f"Open3D could not write {path}")
-    if path.suffix.lower() == ".obj":  # Open3D writes a material file beside the temporary name
-        for extra in path.parent.glob(f".{path.stem}.*.mtl"):
-            extra.unlink()
 
 
 def write_colmap_text(folder: str | Path, c2w: np.ndarray, intrinsics, size: tuple[int, int],

@@ -9,8 +9,11 @@ the geometry).
   (the point projected into frame j lands where frame j sees the same depth).
 - :func:`fuse_points`: back-projects static, consistent pixels, then voxel downsampling and
   statistical outlier removal.
-- :func:`tsdf_mesh`: Open3D ScalableTSDFVolume with colour (float depth: depth_scale 1,
-  convert_rgb_to_intensity False; depth_trunc and voxel size from the scene's depth).
+- :func:`tsdf_mesh`: Open3D TSDF integration with colour (float depth: depth_scale 1,
+  convert_rgb_to_intensity False; depth_trunc and voxel size from the scene's depth). It
+  uses ``UniformTSDFVolume`` over the scene's bounding cube: in open3d-cpu 0.20 on this
+  platform the hash-map volumes (``ScalableTSDFVolume``, ``t.geometry.VoxelBlockGrid``)
+  return empty meshes even for a single flat plane.
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ class FusionConfig:
             distance to their k neighbours exceeds the mean + std_ratio * std of all points.
         tsdf_voxel: TSDF voxel; None = median depth / 150.
         tsdf_trunc: SDF truncation in voxels.
+        tsdf_max_resolution: voxels per side of the TSDF cube at most (memory: about
+            20 bytes per voxel); a larger scene gets coarser voxels.
         depth_trunc: depths beyond this are not integrated; None = 1.5 x the 95th percentile.
     """
 
@@ -52,6 +57,7 @@ class FusionConfig:
     outlier_std: float = 2.0
     tsdf_voxel: float | None = None
     tsdf_trunc: float = 4.0
+    tsdf_max_resolution: int = 256
     depth_trunc: float | None = None
 
 
@@ -229,12 +235,22 @@ def tsdf_mesh(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
     _check(depth, rgb, c2w, static)
     n, h, w = depth.shape
     med = scene_depth(depth)
-    voxel = cfg.tsdf_voxel or med / 150.0
     pos = depth[depth > 0]
     trunc = cfg.depth_trunc or 1.5 * float(np.percentile(pos, 95))
-    vol = o3d.pipelines.integration.ScalableTSDFVolume(
-        voxel_length=voxel, sdf_trunc=cfg.tsdf_trunc * voxel,
-        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+    # The volume is a cube around the (robust) extent of the integrated points.
+    rays = _rays(h, w, np.asarray(intrinsics, np.float64))[::4, ::4]
+    sub = np.where((depth > 0) & (depth < trunc), depth, 0)[:, ::4, ::4]
+    pts = np.concatenate([(rays[d > 0] * d[d > 0, None]) @ T[:3, :3].T + T[:3, 3]
+                          for d, T in zip(sub, c2w)])
+    lo, hi = np.percentile(pts, 0.5, axis=0), np.percentile(pts, 99.5, axis=0)
+    voxel = cfg.tsdf_voxel or med / 150.0
+    margin = 2 * cfg.tsdf_trunc * voxel
+    length = float((hi - lo).max() + 2 * margin)
+    res = int(np.clip(np.ceil(length / voxel), 16, cfg.tsdf_max_resolution))
+    voxel = length / res
+    vol = o3d.pipelines.integration.UniformTSDFVolume(
+        length=length, resolution=res, sdf_trunc=cfg.tsdf_trunc * voxel,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8, origin=lo - margin)
     fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
     intr = o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy)
     for i in range(n):

@@ -28,7 +28,9 @@ class TrackerConfig:
     """Maximum number of new directed edges per new keyframe."""
     max_age: int = 25
     """Edges seen by this many updates and leaving the window are dropped."""
-    iters_new: int = 2
+    iters_locate: int = 2
+    """Motion-only rounds that place a new keyframe against the older ones."""
+    iters_new: int = 3
     """Update + BA rounds after adding a keyframe, and again after the redundancy check."""
     warmup_iters: int = 6
     backend_every: int = 20

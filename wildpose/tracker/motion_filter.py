@@ -7,11 +7,8 @@ import numpy as np
 
 
 class MotionFilter:
-    """Median DIS flow magnitude from the last keyframe, in 1/8-res pixels.
-
-    The median (rather than DROID's mean) keeps independently moving objects that cover less
-    than half the image from triggering keyframes on their own.
-    """
+    """Mean DIS flow magnitude from the last keyframe, in 1/8-res pixels (DROID-SLAM's
+    criterion; moving objects can add keyframes, which costs time but never accuracy)."""
 
     def __init__(self, thresh: float):
         self.thresh = thresh
@@ -32,7 +29,7 @@ class MotionFilter:
             return True
         flow = self._dis.calc(self._last, small, None)
         # quarter-res pixels -> 1/8-res pixels
-        self.last_motion = float(np.median(np.linalg.norm(flow, axis=-1))) / 2
+        self.last_motion = float(np.linalg.norm(flow, axis=-1).mean()) / 2
         return self.last_motion > self.thresh
 
     def set_keyframe(self, image: np.ndarray) -> None:

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from ..ba import BAConfig, bundle_adjust
 from ..frontend.base import DepthPrior, MotionMasker, UpdateOperator
-from ..geometry.lie import se3_to_matrix, se3_inv
+from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul, se3_to_matrix
 from ..geometry.projective import projective_transform
 from .config import TrackerConfig
 from .edges import frame_distance, proximity_edges
@@ -160,6 +160,12 @@ class Tracker:
         else:
             disp = None
         pose = self.store.poses[-1] if n else None
+        if n >= 2 and self.initialized:
+            # Constant velocity, scaled by the frame gaps.
+            f = self.store.frame_index
+            step = se3_log(se3_mul(self.store.poses[-1], se3_inv(self.store.poses[-2])))
+            ratio = (frame_index - f[-1]) / max(f[-1] - f[-2], 1)
+            pose = se3_mul(se3_exp(step * ratio), self.store.poses[-1])
         self.store.append(frame_index, timestamp, feats, pose=pose, disp=disp, prior=prior)
         self.counts["keyframes_added"] += 1
 
@@ -185,6 +191,9 @@ class Tracker:
                               range(lo, t + 1), cfg.radius, cfg.nms, cfg.frontend_thresh,
                               cfg.beta, cfg.max_factors, self._existing())
         self._add_edges(new)
+        # Locate the new keyframe first against the older ones, whose disparities are
+        # settled (a PnP-like start), then refine everything in the window.
+        self._rounds(cfg.iters_locate, t0=t, select=self.graph.jj == t, motion_only=True)
         t0 = max(1, t - cfg.window)
         self._rounds(cfg.iters_new, t0=t0)
         if t >= 3:
@@ -264,18 +273,24 @@ class Tracker:
             store.disps = store.disps.index_copy(0, frames, disps)
         return op, masks, upd
 
-    def _rounds(self, iters: int, t0: int, ba: BAConfig | None = None, use_prior: bool = True):
-        """Update rounds over the current graph."""
-        if len(self.graph) == 0:
-            return None
+    def _rounds(self, iters: int, t0: int, ba: BAConfig | None = None, use_prior: bool = True,
+                select: Tensor | None = None, motion_only: bool = False):
+        """Update rounds over the current graph, or over the edges where ``select`` holds."""
         g = self.graph
+        sel = torch.ones(len(g), dtype=torch.bool) if select is None else select
+        if not bool(sel.any()):
+            return None
+        ii, jj = g.ii[sel], g.jj[sel]
+        op = {k: v[sel] for k, v in g.state.items()}
+        mk = {k: v[sel] for k, v in g.mask_state.items()}
         masks = None
         for _ in range(iters):
-            g.state, masks, _ = self._iterate(g.ii, g.jj, g.state, g.mask_state, t0,
-                                              ba or self.cfg.frontend_ba, use_prior)
-            g.age += 1
-        self._remember(g.ii, g.jj, g.state, g.mask_state)
-        self.last_masks = masks
+            op, masks, _ = self._iterate(ii, jj, op, mk, t0, ba or self.cfg.frontend_ba,
+                                         use_prior, motion_only)
+        for k in g.state:
+            g.state[k][sel] = op[k]
+        g.age[sel] += iters
+        self._remember(ii, jj, op, mk)
         return masks
 
     def _close_loops(self):

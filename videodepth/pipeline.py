@@ -1,0 +1,351 @@
+"""The depth stage: from a pose-stage folder to consistent depth, fused geometry and exports.
+
+:func:`run_depth` reads the pose folder (docs/formats.md: ``poses.npz``, ``keyframes.npz``
+with the 1/8-resolution BA disparities, ``static_prob.npz``, ``run.json`` naming the input),
+reads the frames again (or takes them as an array), reproduces the pose stage's
+preprocessing, optimises consistent depth (:mod:`videodepth.cvd`), fuses a point cloud and
+a TSDF mesh (:mod:`videodepth.fusion`) and writes the depth-stage files into the folder.
+
+All new files are first written into a temporary folder inside the pose folder and moved
+into place only when everything succeeded: a failure (bad input, full disk) leaves the pose
+folder as it was, and existing depth outputs are refused unless ``overwrite``.
+
+Initial disparity: a depth prior from files when given (its scale aligned to the poses by
+the median ratio against the BA disparities of the keyframes, static pixels only: the poses
+define the scale), else the BA disparity of each frame's nearest keyframe, splatted into the
+frame with the poses (z-buffered) and hole-filled from the nearest splatted pixel.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from wildpose.errors import InputError, MissingInputError, OutputExistsError
+
+from .cvd import CVDConfig, _windows, align_prior_scale, optimize_depth, scale_intrinsics
+from .export import (write_colmap_text, write_depth_npz, write_depth_png, write_mesh,
+                     write_ply_points, write_preview_video, write_transforms_json)
+from .atomic import atomic_path, atomic_write_text
+from .fusion import FusionConfig, fuse_points, tsdf_mesh
+
+__all__ = ["DepthStageConfig", "run_depth", "propagate_keyframe_disparity", "DEPTH_OUTPUTS"]
+
+# Everything the depth stage adds to a pose folder (files and folders).
+DEPTH_OUTPUTS = ("depth.npz", "depth", "points.ply", "mesh.ply", "mesh.obj", "mesh.glb",
+                 "sparse", "images", "transforms.json", "preview.mp4", "depth_run.json")
+_EXPORTS = ("colmap", "nerfstudio")
+_MESH_FORMATS = ("ply", "obj", "glb")
+
+
+@dataclass
+class DepthStageConfig:
+    """Settings of :func:`run_depth`.
+
+    Attributes:
+        cvd: the optimiser (:class:`~videodepth.cvd.CVDConfig`).
+        fusion: point cloud and mesh (:class:`~videodepth.fusion.FusionConfig`).
+        mesh: fuse a TSDF mesh (needs Open3D).
+        mesh_formats: any of ``ply``, ``obj``, ``glb``.
+        exports: any of ``colmap`` (``sparse/0`` + ``images/``), ``nerfstudio``
+            (``transforms.json`` + ``images/``).
+        preview: write ``preview.mp4``.
+        static_threshold: a pixel is static where the pose stage's static probability
+            (upsampled) exceeds this.
+    """
+
+    cvd: CVDConfig = field(default_factory=CVDConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    mesh: bool = True
+    mesh_formats: tuple[str, ...] = ("ply",)
+    exports: tuple[str, ...] = ("colmap", "nerfstudio")
+    preview: bool = True
+    static_threshold: float = 0.5
+
+    def __post_init__(self) -> None:
+        bad = [e for e in self.exports if e not in _EXPORTS]
+        if bad:
+            raise InputError(f"unknown export(s) {bad}; choose from {list(_EXPORTS)}")
+        bad = [m for m in self.mesh_formats if m not in _MESH_FORMATS]
+        if bad:
+            raise InputError(f"unknown mesh format(s) {bad}; choose from {list(_MESH_FORMATS)}")
+
+
+# ----------------------------------------------------------------------------- inputs
+def propagate_keyframe_disparity(disps: np.ndarray, keyframes: np.ndarray, c2w: np.ndarray,
+                                 intrinsics) -> np.ndarray:
+    """Disparity for every frame from the keyframes' (BA) disparity.
+
+    Args:
+        disps: ``[K, h, w]`` keyframe disparity (> 0).
+        keyframes: ``[K]`` positions of the keyframes in 0..N-1.
+        c2w: ``[N, 4, 4]``; intrinsics: ``[4]`` of the ``h x w`` maps.
+    Returns:
+        ``[N, h, w]`` float32: keyframes copied; other frames get the nearest keyframe's
+        points projected in (largest disparity wins), holes filled from the nearest pixel.
+    """
+    n, (k, h, w) = len(c2w), disps.shape
+    if k == 0:
+        raise InputError("keyframes.npz holds no keyframe disparity")
+    fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
+    w2c = np.linalg.inv(c2w)
+    out = np.zeros((n, h, w), np.float32)
+    nearest = np.abs(np.arange(n)[:, None] - np.asarray(keyframes)[None]).argmin(1)
+    for i in range(n):
+        kf = int(nearest[i])
+        src = int(keyframes[kf])
+        if src == i:
+            out[i] = disps[kf]
+            continue
+        d = disps[kf].reshape(-1).astype(np.float64)
+        ok = d > 0
+        T = w2c[i] @ c2w[src]
+        q = (rays[ok] / d[ok, None]) @ T[:3, :3].T + T[:3, 3]
+        front = q[:, 2] > 1e-6
+        q = q[front]
+        pu = np.rint(fx * q[:, 0] / q[:, 2] + cx).astype(np.int64)
+        pv = np.rint(fy * q[:, 1] / q[:, 2] + cy).astype(np.int64)
+        inside = (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h)
+        flat = np.zeros(h * w)
+        np.maximum.at(flat, pv[inside] * w + pu[inside], 1.0 / q[inside, 2])
+        img = flat.reshape(h, w)
+        if not (img > 0).any():  # no overlap at all: fall back to the keyframe's map
+            out[i] = disps[kf]
+            continue
+        _, (iv, iu) = ndimage.distance_transform_edt(img <= 0, return_indices=True)
+        out[i] = img[iv, iu]
+    return out
+
+
+def _read_run_info(folder: Path) -> dict:
+    path = folder / "run.json"
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path} is not valid JSON: {e}") from e
+
+
+def _preprocessor(pose, run_info: dict):
+    """Rebuild the pose stage's Preprocessor and check that it reproduces its intrinsics."""
+    from wildpose.io.intrinsics import Calibration
+    from wildpose.io.preprocess import Preprocessor
+
+    prep = run_info.get("preprocessing", {})
+    dist = prep.get("distortion")
+    calib = Calibration(pose.intrinsics_input, None if dist is None else np.asarray(dist))
+    resized = prep.get("resized_size")
+    area = int(resized[0] * resized[1]) if resized else int(np.prod(pose.image_size))
+    for multiple in (8, 16):
+        pre = Preprocessor(calib, pose.input_size, target_area=area, multiple=multiple)
+        if tuple(pre.working_size) == tuple(pose.image_size) and \
+                np.allclose(pre.intrinsics, pose.intrinsics, rtol=1e-6, atol=1e-6):
+            return pre
+    raise InputError(f"cannot reproduce the pose stage's preprocessing (working size "
+                     f"{pose.image_size}, intrinsics {pose.intrinsics.tolist()}) from run.json")
+
+
+def _read_frames(pose, run_info: dict, frames, pre) -> np.ndarray:
+    """Working-resolution frames ``[N, h, w, 3]`` of the pose folder's frames."""
+    n = len(pose.frame_indices)
+    if frames is None:
+        from wildpose.io.frames import open_source
+
+        spec = run_info.get("input", {})
+        path = spec.get("path")
+        if not path:
+            raise MissingInputError("run.json names no input path; pass the frames to run_depth")
+        if not Path(path).exists():
+            raise MissingInputError(f"the input named in run.json is gone: {path}")
+        sel = spec.get("selection", {})
+        source = open_source(path, stride=sel.get("stride", 1), start=sel.get("start", 0),
+                             end=sel.get("end"), max_frames=sel.get("max_frames"), min_frames=0)
+        wanted = {int(f): k for k, f in enumerate(pose.frame_indices)}
+        out = [None] * n
+        for fr in source:
+            if fr.index in wanted:
+                out[wanted[fr.index]] = pre(fr.rgb)
+        missing = [int(pose.frame_indices[k]) for k, f in enumerate(out) if f is None]
+        if missing:
+            raise InputError(f"input {path} lacks {len(missing)} frame(s) of the pose folder, "
+                             f"e.g. frame {missing[0]} (pose folder and input do not match)")
+        return np.stack(out)
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise InputError(f"frames must be [N, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
+    if len(frames) != n:
+        raise InputError(f"{len(frames)} frames given but the pose folder has {n} poses")
+    if tuple(frames.shape[1:3]) != tuple(pose.input_size):
+        raise InputError(f"frames are {frames.shape[1]}x{frames.shape[2]} but the pose folder's "
+                         f"input was {pose.input_size[0]}x{pose.input_size[1]}")
+    return np.stack([pre(f) for f in frames])
+
+
+def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray) -> tuple[np.ndarray, float]:
+    """Depth prior files -> disparity [N, h, w] in the poses' scale, and the scale used."""
+    import torch
+    from wildpose.io.depth_prior import FileDepthPrior
+
+    prior = FileDepthPrior(folder, pre, scale=scale)
+    dummy = torch.zeros(1)
+    maps = []
+    for f in pose.frame_indices:
+        d = prior.depth(int(f), dummy)
+        if d is None:
+            raise InputError(f"depth prior folder {folder} has no map for frame {int(f)}")
+        maps.append(d.numpy())
+    depth = np.stack(maps)
+    with np.errstate(divide="ignore"):
+        disp = np.where(depth > 0, 1.0 / np.maximum(depth, 1e-12), 0.0).astype(np.float32)
+    h8, w8 = ba_init.shape[1:]
+    kf = pose.keyframe_indices
+    low = np.stack([cv2.resize(disp[k], (w8, h8), interpolation=cv2.INTER_NEAREST) for k in kf])
+    s = align_prior_scale(low, pose.keyframe_disps, pose.static_prob[kf])
+    disp *= s
+    # Pixels without a prior take the BA-propagated disparity.
+    fill = np.stack([cv2.resize(b, disp.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for b in ba_init])
+    return np.where(disp > 0, disp, fill), s
+
+
+# ----------------------------------------------------------------------------- outputs
+def _move_into(tmp: Path, folder: Path) -> None:
+    """Move every entry of ``tmp`` into ``folder``, replacing same-named entries."""
+    for entry in sorted(tmp.iterdir()):
+        dst = folder / entry.name
+        if dst.is_dir():
+            old = dst.with_name(f".{dst.name}.old-{uuid.uuid4().hex[:8]}")
+            os.rename(dst, old)
+            os.rename(entry, dst)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(entry, dst)
+
+
+def _bar(enabled: bool, total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, file=sys.stderr, dynamic_ncols=True)
+
+
+def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | None = None,
+              depth_scale: float | None = None, config: DepthStageConfig | None = None,
+              overwrite: bool = False, progress: bool = True) -> dict:
+    """Consistent depth, fusion and exports for a pose-stage folder, written into it.
+
+    Args:
+        pose_dir: folder written by ``wildpose.pipeline.run_pose`` (docs/formats.md).
+        frames: None to read the input named in ``run.json``, or the selected frames as
+            ``[N, H, W, 3]`` uint8 at the input resolution.
+        depth_prior: optional folder of per-frame depth maps (``wildpose.io.depth_prior``
+            formats, input resolution); aligned to the poses' scale.
+        depth_scale: stored value / scale = metres for the prior files (None: per format).
+        config: :class:`DepthStageConfig`.
+        overwrite: replace existing depth-stage outputs.
+        progress: show progress bars on stderr.
+    Returns:
+        a JSON-ready summary (also written as ``depth_run.json``).
+    Raises:
+        MissingInputError: the pose folder, one of its files, or the input is missing.
+        InputError: files disagree (frame counts, sizes), a prior is malformed.
+        OutputExistsError: depth outputs exist and ``overwrite`` is False.
+        OSError: writing failed (e.g. disk full); nothing in the folder was changed.
+    """
+    from wildpose.io.outputs import read_pose_outputs
+
+    cfg = config or DepthStageConfig()
+    folder = Path(pose_dir)
+    if not folder.is_dir():
+        raise MissingInputError(f"pose folder not found: {folder}")
+    existing = [name for name in DEPTH_OUTPUTS if (folder / name).exists()]
+    if existing and not overwrite:
+        raise OutputExistsError(f"{folder} already holds depth-stage outputs ({', '.join(existing)}); "
+                                "pass overwrite (--overwrite) to replace them")
+    t0 = time.perf_counter()
+    pose = read_pose_outputs(folder)
+    run_info = _read_run_info(folder)
+    pre = _preprocessor(pose, run_info)
+    rgb = _read_frames(pose, run_info, frames, pre)
+    n = len(rgb)
+    h8, w8 = pose.static_prob.shape[1:]
+    K8 = scale_intrinsics(pose.intrinsics, pose.image_size, (h8, w8))
+    ba_init = propagate_keyframe_disparity(pose.keyframe_disps, pose.keyframe_indices, pose.c2w, K8)
+    prior_scale = None
+    init = ba_init
+    if depth_prior is not None:
+        init, prior_scale = _prior_disparity(depth_prior, depth_scale, pose, pre, ba_init)
+    t_read = time.perf_counter() - t0
+
+    total = cfg.cvd.stage1_iters + cfg.cvd.stage2_iters
+    with _bar(progress, total * len(_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
+              "consistent depth") as bar:
+        res = optimize_depth(rgb, pose.c2w, pose.intrinsics, init, pose.static_prob, cfg.cvd,
+                             progress=bar.update)
+    depth, unc, Kd = res.depth, res.uncertainty, res.intrinsics
+    hd, wd = depth.shape[1:]
+    small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in rgb])
+    static = np.stack([cv2.resize(p, (wd, hd), interpolation=cv2.INTER_LINEAR)
+                       for p in pose.static_prob]) > cfg.static_threshold
+    names = [f"{int(f):06d}" for f in pose.frame_indices]
+
+    t1 = time.perf_counter()
+    tmp = Path(tempfile.mkdtemp(prefix=".depth-partial-", dir=folder))
+    summary: dict = {}
+    try:
+        with _bar(progress, 4, "fusion and export") as bar:
+            write_depth_npz(tmp / "depth.npz", depth, unc, pose.frame_indices, Kd)
+            over = sum(write_depth_png(tmp / "depth" / f"{nm}.png", d) for nm, d in zip(names, depth))
+            cloud = fuse_points(depth, small, pose.c2w, Kd, static, unc, cfg.fusion)
+            write_ply_points(tmp / "points.ply", cloud)
+            bar.update()
+            n_tri = 0
+            if cfg.mesh:
+                mesh = tsdf_mesh(depth, small, pose.c2w, Kd, static, cfg.fusion)
+                n_tri = len(mesh.triangles)
+                for fmt in cfg.mesh_formats:
+                    write_mesh(tmp / f"mesh.{fmt}", mesh)
+            bar.update()
+            if cfg.exports:
+                for nm, img in zip(names, rgb):
+                    with atomic_path(tmp / "images" / f"{nm}.jpg") as p:
+                        if not cv2.imwrite(str(p), img[..., ::-1]):
+                            raise OSError(f"OpenCV could not write {p}")
+            size = tuple(int(s) for s in pose.image_size)
+            if "colmap" in cfg.exports:
+                write_colmap_text(tmp / "sparse" / "0", pose.c2w, pose.intrinsics, size,
+                                  [f"{nm}.jpg" for nm in names], cloud)
+            if "nerfstudio" in cfg.exports:
+                write_transforms_json(tmp / "transforms.json", pose.c2w, pose.intrinsics, size,
+                                      [f"images/{nm}.jpg" for nm in names],
+                                      [f"depth/{nm}.png" for nm in names])
+            bar.update()
+            if cfg.preview:
+                write_preview_video(tmp / "preview.mp4", small, depth, ~static)
+            bar.update()
+        summary = {
+            "frames": n, "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
+            "init": "depth prior" if depth_prior is not None else "BA keyframe disparity",
+            "depth_prior": None if depth_prior is None else str(depth_prior),
+            "prior_scale_to_poses": prior_scale, "points": len(cloud), "mesh_triangles": n_tri,
+            "depth_png_out_of_range": int(over), "cvd": res.stats,
+            "timings_s": {"read": t_read, "cvd": res.stats["total_s"],
+                          "fusion_export": time.perf_counter() - t1,
+                          "total": time.perf_counter() - t0},
+            "config": asdict(cfg),
+        }
+        atomic_write_text(tmp / "depth_run.json", json.dumps(summary, indent=2, default=str))
+        _move_into(tmp, folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return summary
