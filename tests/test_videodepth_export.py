@@ -5,12 +5,13 @@ import json
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from _videodepth_data import hololens_clip
 from videodepth.export import (opencv_to_opengl, read_depth_png, write_colmap_text, write_depth_png,
                                write_mesh, write_ply_points, write_preview_video,
                                write_transforms_json)
-from videodepth.fusion import (PointCloud, chamfer_distance, consistent_mask, fuse_points,
+from videodepth.fusion import (FusionConfig, PointCloud, chamfer_distance, consistent_mask, fuse_points,
                                sample_mesh, tsdf_mesh)
 
 o3d = pytest.importorskip("open3d")
@@ -54,15 +55,15 @@ def test_dynamic_and_inconsistent_pixels_are_excluded(clip):
     corrupt[3, 30:60, 60:100] *= 1.5  # one frame's patch disagrees with its neighbours
     keep = consistent_mask(corrupt, c2w, K, static=static)
     assert keep[3, 30:60, 60:100].mean() < 0.1 < keep[3, 30:60, 100:].mean()
-    cloud = fuse_points(gt, frames, c2w, K, static=static)
-    full = fuse_points(gt, frames, c2w, K)
-    # No point of the masked-out columns of frame 0's view survives.
-    w2c = np.linalg.inv(c2w[0])
-    q = cloud.points @ w2c[:3, :3].T + w2c[:3, 3]
-    u = K[0] * q[:, 0] / q[:, 2] + K[2]
-    in_view = (q[:, 2] > 0) & (u >= 0) & (u < 135)
-    assert len(cloud) < len(full)
-    assert (u[in_view] < 38).mean() < 0.02
+    # Dynamic pixels never enter the cloud, even with the consistency test switched off.
+    moving = np.ones(gt.shape, bool)
+    moving[3, 30:60, 60:100] = False
+    loose = FusionConfig(min_agree=0, outlier_std=100.0)
+    patch = _gt_points(np.where(moving, 0, corrupt)[3:4], c2w[3:4], K)
+    for mask, present in ((None, True), (moving, False)):
+        cloud = fuse_points(corrupt, frames, c2w, K, static=mask, config=loose)
+        dist, _ = cKDTree(cloud.points).query(patch)
+        assert (np.median(dist) < 0.01) == present
 
 
 def test_depth_png_and_ply_round_trip(tmp_path):
@@ -108,7 +109,8 @@ def test_colmap_model_reads_back_with_the_same_poses(tmp_path, clip):
     for image in rec.images.values():
         pose = image.cam_from_world()
         w2c = np.vstack([pose.matrix(), [0, 0, 0, 1]])
-        assert np.allclose(np.linalg.inv(w2c), c2w[names.index(image.name)], atol=1e-9)
+        # HoloLens rotations carry 6 digits, so they are orthonormal to ~1e-6 only.
+        assert np.allclose(np.linalg.inv(w2c), c2w[names.index(image.name)], atol=1e-5)
 
 
 def test_transforms_json_is_opengl_camera_to_world(tmp_path, clip):

@@ -39,7 +39,7 @@ class DISConfig:
     """Forward-backward error (half-res px) at which confidence falls to exp(-1)."""
     photo_sigma: float = 0.08
     """Photometric error (intensity in [0, 1]) at which confidence falls to exp(-1)."""
-    refresh_px: float = 0.75
+    refresh_px: float = 1.5
     """Recompute an edge's flow when the induced coordinates moved this far (1/8 px, mean)
     from those its flow was initialised with."""
     damping: float = 1e-3
@@ -81,6 +81,7 @@ class DISFlowOperator(UpdateOperator):
 
     def encode(self, image: Tensor) -> Features:
         return {"gray_half": torch.from_numpy(_gray_half(image))}
+    # The tracker adds "frame_index" (a 0-d long tensor) to every frame's features.
 
     def init_edges(self, frames_i: Features, frames_j: Features) -> Features:
         # Flows are computed lazily by the first update, initialised from the induced flow.
@@ -104,26 +105,47 @@ class DISFlowOperator(UpdateOperator):
         return upd, state
 
     def _compute(self, frames_i, frames_j, coords8: Tensor, which: Tensor, state: Features) -> Features:
-        """DIS flows for edges ``which`` initialised from coords8 [E, h, w, 2] (1/8 px)."""
+        """DIS flows for edges ``which`` initialised from coords8 [E, h, w, 2] (1/8 px).
+
+        An edge and its reverse share their two flows (each one's forward flow is the
+        other's backward flow), so a pair costs two DIS calls, not four.
+        """
         state = {k: v.clone() for k, v in state.items()}
-        target, weight, init = state["target"], state["weight"], state["init"]
         h, w = coords8.shape[1:3]
         grid8 = pixel_grid(h, w)
-        for e in which.tolist():
-            src = frames_i["gray_half"][e].numpy()
-            dst = frames_j["gray_half"][e].numpy()
+        fid_i = frames_i["frame_index"].tolist()
+        fid_j = frames_j["frame_index"].tolist()
+        todo = which.tolist()
+        position = {(fid_i[e], fid_j[e]): e for e in todo}
+        done: set[int] = set()
+
+        def half_res_init(e):
             flow8 = coords8[e] - grid8
-            init_half = 4 * F.interpolate(flow8.permute(2, 0, 1)[None], scale_factor=4,
-                                          mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
-            fwd = dis_flow(self._dis, src, dst, init_half.numpy())
-            bwd = dis_flow(self._dis, dst, src, -fwd)
+            up = F.interpolate(flow8.permute(2, 0, 1)[None], scale_factor=4, mode="bilinear",
+                               align_corners=False)[0].permute(1, 2, 0)
+            return (4 * up).numpy()
+
+        def store(e, fwd, bwd, src, dst):
             conf = self._confidence(src, dst, fwd, bwd)
             f8 = F.avg_pool2d(torch.from_numpy(fwd).permute(2, 0, 1)[None], 4)[0].permute(1, 2, 0) / 4
             c8 = F.avg_pool2d(torch.from_numpy(conf)[None, None], 4)[0, 0]
-            target[e] = grid8 + f8
-            weight[e] = c8[..., None].expand(h, w, 2)
-            init[e] = coords8[e]
-        state["computed"][which] = True
+            state["target"][e] = grid8 + f8
+            state["weight"][e] = c8[..., None].expand(h, w, 2)
+            state["init"][e] = coords8[e]
+            state["computed"][e] = True
+            done.add(e)
+
+        for e in todo:
+            if e in done:
+                continue
+            src = frames_i["gray_half"][e].numpy()
+            dst = frames_j["gray_half"][e].numpy()
+            fwd = dis_flow(self._dis, src, dst, half_res_init(e))
+            rev = position.get((fid_j[e], fid_i[e]))
+            bwd = dis_flow(self._dis, dst, src, half_res_init(rev) if rev is not None else -fwd)
+            store(e, fwd, bwd, src, dst)
+            if rev is not None and rev not in done:
+                store(rev, bwd, fwd, dst, src)
         return state
 
     def _confidence(self, src, dst, fwd, bwd) -> np.ndarray:

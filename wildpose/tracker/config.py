@@ -19,18 +19,18 @@ class TrackerConfig:
     """Keyframes collected before the first BA."""
     keyframe_thresh: float = 3.0
     """Frame distance below which the second-newest keyframe is redundant and removed."""
-    window: int = 25
+    window: int = 16
     """Keyframes in the sliding window of the frontend BA."""
     radius: int = 2
     nms: int = 1
     frontend_thresh: float = 16.0
-    max_factors: int = 48
+    max_factors: int = 24
     """Maximum number of new directed edges per new keyframe."""
     max_age: int = 25
     """Edges seen by this many updates and leaving the window are dropped."""
     iters_locate: int = 2
     """Motion-only rounds that place a new keyframe against the older ones."""
-    iters_new: int = 3
+    iters_new: int = 2
     """Update + BA rounds after adding a keyframe, and again after the redundancy check."""
     warmup_iters: int = 6
     backend_every: int = 20
@@ -56,5 +56,5 @@ class TrackerConfig:
     beta: float = 0.3
     use_masks: bool = True
     """Multiply BA weights by the per-edge motion masks (off: the ablation baseline)."""
-    frontend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=2, lm=1e-4, ep=0.1))
+    frontend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=1, lm=1e-4, ep=0.1))
     backend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=2, lm=1e-5, ep=1e-2))

@@ -88,7 +88,7 @@ def _keyframe_static(tracker) -> np.ndarray:
 
 
 def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
-    from .tracker import _to_tensor_image
+    from .tracker import _to_tensor_image, encode_frame
 
     store, cfg = tracker.store, tracker.cfg
     nk = len(store)
@@ -112,9 +112,8 @@ def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
     poses = torch.cat([store.poses[used], init])
     disps = torch.cat([store.disps[used], torch.ones(nbatch, tracker.h, tracker.w)])
 
-    feats = [tracker.operator.encode(_to_tensor_image(img)) for _, _, img in batch]
-    for fe, (_, _, img) in zip(feats, batch):
-        fe.update(tracker.masker.encode(_to_tensor_image(img)))
+    feats = [encode_frame(tracker.operator, tracker.masker, _to_tensor_image(img), f)
+             for f, _, img in batch]
     src = [k for ks in nb for k in ks]
     dst = [b for b, ks in enumerate(nb) for _ in ks]
     fi = {name: torch.stack([store.features[name][k] for k in src]) for name in store.features}

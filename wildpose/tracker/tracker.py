@@ -58,6 +58,15 @@ def _to_tensor_image(image: np.ndarray) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255
 
 
+def encode_frame(operator: UpdateOperator, masker: MotionMasker, image: Tensor,
+                 frame_index: int) -> dict[str, Tensor]:
+    """Per-frame features of both frontend parts, plus the frame's input index."""
+    feats = operator.encode(image)
+    feats.update(masker.encode(image))
+    feats["frame_index"] = torch.tensor(int(frame_index))
+    return feats
+
+
 def prior_disparity(depth: Tensor, h: int, w: int) -> Tensor:
     """1/8-res disparity [h, w] from a working-res depth map (0 / non-finite = unknown):
     the mean disparity of each 8x8 block's valid pixels, 0 where a block has none."""
@@ -145,8 +154,7 @@ class Tracker:
     def _add_keyframe(self, frame_index, timestamp, image):
         img = _to_tensor_image(image)
         with self._timer("encode"):
-            feats = self.operator.encode(img)
-            feats.update(self.masker.encode(img))
+            feats = encode_frame(self.operator, self.masker, img, frame_index)
         prior = None
         if self.depth_prior is not None:
             depth = self.depth_prior.depth(frame_index, img)

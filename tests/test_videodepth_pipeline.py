@@ -1,0 +1,141 @@
+"""run_depth on a pose folder synthesised in the pose stage's format from hololens-000
+ground truth, and its bad-input behaviour."""
+
+import errno
+
+import cv2
+import numpy as np
+import pytest
+
+import videodepth.pipeline as vp
+from eval.datasets import load
+from eval.metrics import depth_metrics
+from videodepth.cvd import CVDConfig
+from videodepth.export import read_depth_png
+from videodepth.metrics import simulate_ba_init
+from videodepth.pipeline import DepthStageConfig, run_depth
+from wildpose.errors import InputError, MissingInputError, OutputExistsError
+from wildpose.io.intrinsics import Calibration
+from wildpose.io.outputs import OutputFolder, PoseResult, write_pose_outputs
+from wildpose.io.preprocess import Preprocessor
+
+STRIDE, N = 4, 10
+FAST = DepthStageConfig(cvd=CVDConfig(stage1_iters=60, stage2_iters=40), mesh_formats=("ply", "glb"))
+
+
+def _make_pose_folder(shared_data, out):
+    seq = load("deepvideomvs", shared_data, "hololens-000")
+    idx = np.arange(0, STRIDE * N, STRIDE)
+    pre = Preprocessor(Calibration(seq.intrinsics), seq.image_size, target_area=180 * 270)
+    gt = np.stack([pre.depth(seq.depth(int(i))) for i in idx])
+    kf = np.arange(0, N, 2)
+    disps = simulate_ba_init(gt[kf], factor=8, noise=0.15, scale_jitter=0.1, seed=3)
+    h8, w8 = disps.shape[1:]
+    static = np.ones((N, h8, w8), np.float32)
+    pose = PoseResult(
+        c2w=seq.gt_c2w[idx], frame_indices=idx, timestamps=idx / 30.0, keyframe_indices=kf,
+        intrinsics=pre.intrinsics, intrinsics_input=pre.intrinsics_input,
+        image_size=pre.working_size, input_size=pre.input_size, keyframe_disps=disps,
+        static_prob=static, edge_ii=np.array([0]), edge_jj=np.array([1]),
+        edge_masks=np.ones((1, h8, w8), np.float32),
+        dynamic_masks_input_res=np.zeros((N, *pre.input_size), bool),
+        run_info={"input": {"path": str(seq.frame_paths[0].parent), "kind": "images",
+                            "selection": {"stride": STRIDE, "start": 0, "end": STRIDE * N,
+                                          "max_frames": None}},
+                  "preprocessing": pre.describe()})
+    with OutputFolder(out) as tmp:
+        write_pose_outputs(tmp, pose)
+    return gt, disps, seq, idx
+
+
+@pytest.fixture(scope="module")
+def done(shared_data, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("run") / "poses"
+    gt, disps, seq, idx = _make_pose_folder(shared_data, folder)
+    summary = run_depth(folder, config=FAST, progress=False)
+    return folder, gt, disps, summary
+
+
+def test_run_depth_writes_every_output(done):
+    folder, gt, disps, summary = done
+    with np.load(folder / "depth.npz") as d:
+        depth, K = d["depth"], d["intrinsics"]
+        assert list(d["frame_indices"]) == list(range(0, STRIDE * N, STRIDE))
+        assert d["uncertainty"].shape == depth.shape
+    assert depth.shape[1:] == (gt.shape[1] // 2, gt.shape[2] // 2)
+    for name in ("points.ply", "mesh.ply", "mesh.glb", "transforms.json", "preview.mp4",
+                 "sparse/0/images.txt", "images/000000.jpg", "depth/000004.png", "depth_run.json"):
+        assert (folder / name).is_file(), name
+    png = read_depth_png(folder / "depth" / "000004.png")
+    assert np.abs(png - depth[1])[depth[1] < 13].max() <= 1 / 5000
+    assert summary["points"] > 1000 and summary["mesh_triangles"] > 1000
+    assert not list(folder.glob(".depth-partial-*"))
+    # The optimised depth beats the (propagated, upsampled) BA initialisation.
+    up = lambda x: np.stack([cv2.resize(m, gt.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for m in x])
+    kf = np.arange(0, N, 2)
+    m_cvd = depth_metrics(up(depth)[kf], gt[kf])
+    m_init = depth_metrics(up(1 / disps), gt[kf])
+    assert m_cvd.abs_rel < m_init.abs_rel and m_cvd.delta1 >= m_init.delta1
+
+
+def test_existing_outputs_are_refused_and_kept(done):
+    folder, *_ = done
+    before = (folder / "depth.npz").read_bytes()
+    with pytest.raises(OutputExistsError, match="depth.npz"):
+        run_depth(folder, config=FAST, progress=False)
+    assert (folder / "depth.npz").read_bytes() == before
+
+
+def test_missing_or_mismatched_pose_folder(tmp_path, done):
+    with pytest.raises(MissingInputError):
+        run_depth(tmp_path / "nope", progress=False)
+    (tmp_path / "half").mkdir()
+    with pytest.raises(MissingInputError, match="poses.npz"):
+        run_depth(tmp_path / "half", progress=False)
+    folder, *_ = done
+    frames = np.zeros((N - 1, 360, 540, 3), np.uint8)
+    with pytest.raises(InputError, match="pose folder has"):
+        run_depth(folder, frames, config=FAST, overwrite=True, progress=False)
+
+
+def test_bad_depth_priors(done, tmp_path):
+    folder, *_ = done
+    before = (folder / "depth.npz").read_bytes()
+    for name, arr in (("nan", np.full((360, 540), np.nan, np.float32)),
+                      ("size", np.ones((100, 100), np.float32))):
+        prior = tmp_path / name
+        prior.mkdir()
+        for f in range(0, STRIDE * N, STRIDE):
+            np.save(prior / f"{f:06d}.npy", arr)
+        with pytest.raises(InputError, match=f"{f:06d}.npy|000000.npy"):
+            run_depth(folder, depth_prior=prior, config=FAST, overwrite=True, progress=False)
+    assert (folder / "depth.npz").read_bytes() == before
+
+
+def test_metric_prior_is_aligned_to_the_pose_scale(shared_data, tmp_path):
+    folder = tmp_path / "poses"
+    gt, disps, seq, idx = _make_pose_folder(shared_data, folder)
+    prior = tmp_path / "prior"
+    prior.mkdir()
+    for i in idx:  # a "metric" prior off by a factor of 2
+        np.save(prior / f"{int(i):06d}.npy", 2.0 * seq.depth(int(i)))
+    cfg = DepthStageConfig(cvd=CVDConfig(stage1_iters=20, stage2_iters=10), mesh=False,
+                           exports=(), preview=False)
+    summary = run_depth(folder, depth_prior=prior, config=cfg, progress=False)
+    assert summary["prior_scale_to_poses"] == pytest.approx(2.0, rel=0.1)
+
+
+def test_full_disk_leaves_the_folder_unchanged(shared_data, tmp_path, monkeypatch):
+    folder = tmp_path / "poses"
+    _make_pose_folder(shared_data, folder)
+    before = sorted(p.name for p in folder.iterdir())
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(vp, "write_ply_points", full)
+    cfg = DepthStageConfig(cvd=CVDConfig(stage1_iters=5, stage2_iters=5), mesh=False)
+    with pytest.raises(OSError) as err:
+        run_depth(folder, config=cfg, progress=False)
+    assert err.value.errno == errno.ENOSPC
+    assert sorted(p.name for p in folder.iterdir()) == before

@@ -1,0 +1,97 @@
+"""wp-depth: poses, motion masks, consistent depth, fused geometry and exports of a video.
+
+    wp-depth VIDEO --intrinsics fx fy cx cy [--out DIR] [--mesh] [--export colmap,nerfstudio]
+    wp-depth --pose-dir DIR            # the depth stage alone, on a wp-pose output folder
+    wp-depth [--example]               # a generated dynamic scene, processed end to end
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+from wildpose.errors import WildPoseError
+
+from .cvd import CVDConfig
+from .pipeline import DepthStageConfig, run_depth
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from wildpose.cli.pose import add_input_arguments
+
+    ap = argparse.ArgumentParser(prog="wp-depth", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_input_arguments(ap)
+    ap.add_argument("--out", help="output folder (default: <input>_wildpose, or wp_example)")
+    ap.add_argument("--pose-dir", help="run only the depth stage on this wp-pose folder")
+    ap.add_argument("--example", action="store_true",
+                    help="generate a dynamic synthetic scene and process it (also without input)")
+    ap.add_argument("--mesh", action="store_true", help="fuse a TSDF mesh (needs Open3D)")
+    ap.add_argument("--mesh-formats", type=_csv, default=("ply",), help="ply,obj,glb")
+    ap.add_argument("--export", type=_csv, default=(), help="colmap,nerfstudio")
+    ap.add_argument("--no-preview", action="store_true", help="skip preview.mp4")
+    ap.add_argument("--cvd-iters", type=int, nargs=2, metavar=("STAGE1", "STAGE2"),
+                    default=(CVDConfig.stage1_iters, CVDConfig.stage2_iters),
+                    help="Adam iterations of the two optimisation stages")
+    ap.add_argument("--window", type=int, default=CVDConfig.window,
+                    help="frames per optimisation window (bounds memory)")
+    return ap
+
+
+def _example(out: Path, args, progress: bool) -> tuple:
+    """A generated dynamic scene through the pose stage; returns (pose folder, frames)."""
+    from wildpose.pipeline import run_pose
+    from wildpose.synth import SceneConfig, generate
+
+    seq = generate(SceneConfig(height=240, width=320, frames=40, dynamic=2, seed=0))
+    run_pose(list(seq.rgb), seq.intrinsics, out, overwrite=args.overwrite, progress=progress)
+    return out, seq.rgb
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="wp-depth: %(message)s")
+    cfg = DepthStageConfig(cvd=CVDConfig(stage1_iters=args.cvd_iters[0],
+                                         stage2_iters=args.cvd_iters[1], window=args.window),
+                           mesh=args.mesh, mesh_formats=args.mesh_formats,
+                           exports=args.export, preview=not args.no_preview)
+    progress = not args.quiet
+    try:
+        t = time.perf_counter()
+        frames = None
+        if args.pose_dir:
+            out = Path(args.pose_dir)
+        elif args.example or not args.input:
+            out, frames = _example(Path(args.out or "wp_example"), args, progress)
+        else:
+            from wildpose.cli.pose import calibration, open_input, pose_config
+            from wildpose.pipeline import run_pose
+
+            out = Path(args.out or f"{Path(args.input).with_suffix('')}_wildpose")
+            run_pose(open_input(args), calibration(args), out, config=pose_config(args),
+                     overwrite=args.overwrite, depth_prior=args.depth_prior,
+                     depth_scale=args.depth_scale, progress=progress)
+        summary = run_depth(out, frames, depth_prior=args.depth_prior,
+                            depth_scale=args.depth_scale, config=cfg, overwrite=args.overwrite,
+                            progress=progress)
+    except (WildPoseError, OSError, ImportError) as e:
+        print(f"wp-depth: error: {e}", file=sys.stderr)
+        return 2
+    tm = summary["timings_s"]
+    print(f"wp-depth: {summary['frames']} frames, depth {summary['depth_size'][1]}x"
+          f"{summary['depth_size'][0]}, {summary['points']} points, {summary['mesh_triangles']} "
+          f"mesh triangles; depth stage {tm['total']:.1f} s (CVD {tm['cvd']:.1f} s), total "
+          f"{time.perf_counter() - t:.1f} s -> {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
