@@ -1,0 +1,108 @@
+"""The pose stage end to end on generated scenes with exact ground truth, and wp-pose."""
+
+import logging
+
+import numpy as np
+import pytest
+
+from eval.metrics.masks import mask_scores
+from eval.metrics.trajectory import ate
+from wildpose.cli.pose import main as wp_pose
+from wildpose.io import Calibration, frames_from_arrays, read_tum
+from wildpose.pipeline import PoseConfig, estimate_poses
+from wildpose.synth import SceneConfig, generate, write_tum
+
+
+def run(seq, masks=True):
+    cfg = PoseConfig()
+    cfg.tracker.use_masks = masks
+    src = frames_from_arrays(seq.rgb, seq.timestamps)
+    return estimate_poses(src, Calibration(np.asarray(seq.intrinsics, dtype=np.float64)), cfg,
+                          progress=False)
+
+
+def extent(c2w):
+    return float(np.linalg.norm(np.ptp(c2w[:, :3, 3], axis=0)))
+
+
+@pytest.fixture(scope="module")
+def dynamic_scene():
+    return generate(SceneConfig(height=240, width=320, frames=60, motion="handheld", dynamic=3,
+                                coverage=0.3, seed=3))
+
+
+def test_static_scene_is_tracked_accurately():
+    seq = generate(SceneConfig(height=240, width=320, frames=48, motion="linear", dynamic=0, seed=1))
+    res, _ = run(seq)
+    assert res.c2w.shape == (48, 4, 4)
+    assert len(res.keyframe_positions) >= 5
+    err = ate(res.c2w, seq.c2w).rmse
+    assert err < 0.01 * extent(seq.c2w), f"ATE {err} on a {extent(seq.c2w)} trajectory"
+
+
+def test_motion_masks_remove_dynamic_outliers(dynamic_scene):
+    seq = dynamic_scene
+    with_masks, pre = run(seq, masks=True)
+    without, _ = run(seq, masks=False)
+    e_masks = ate(with_masks.c2w, seq.c2w).rmse
+    e_plain = ate(without.c2w, seq.c2w).rmse
+    assert e_masks < 0.33 * e_plain, f"ATE with masks {e_masks}, without {e_plain}"
+    pred = np.stack([pre.to_input_resolution(p.astype(np.float32)) < 0.5 for p in with_masks.static_prob])
+    iou = mask_scores(pred, seq.dynamic_mask).iou
+    assert iou > 0.45, f"dynamic-mask IoU {iou}"
+
+
+def test_wp_pose_command_writes_the_output_folder(tmp_path):
+    seq = generate(SceneConfig(height=192, width=256, frames=30, motion="lateral", dynamic=1, seed=2))
+    scene = tmp_path / "scene"
+    write_tum(seq, scene, video=True)
+    out = tmp_path / "pose"
+    args = [str(scene / "rgb.mp4"), "--intrinsics", *map(str, seq.intrinsics), "--out", str(out), "--quiet"]
+    assert wp_pose(args) == 0
+    t, c2w = read_tum(out / "trajectory.tum")
+    assert len(t) == 30
+    poses = np.load(out / "poses.npz")
+    assert poses["c2w"].shape == (30, 4, 4) and len(poses["keyframe_indices"]) >= 2
+    assert len(list((out / "masks").glob("dynamic_*.png"))) == 30
+    for name in ("keyframes.npz", "static_prob.npz", "edges.npz", "trajectory.png", "run.json"):
+        assert (out / name).is_file(), name
+    assert ate(c2w, seq.c2w).rmse < 0.05 * extent(seq.c2w)
+    # an existing output folder is refused, and left as it was
+    before = (out / "trajectory.tum").read_bytes()
+    assert wp_pose(args) == 2
+    assert (out / "trajectory.tum").read_bytes() == before
+    assert wp_pose(args + ["--overwrite"]) == 0
+
+
+@pytest.mark.parametrize("intrinsics,message", [
+    (["-100", "100", "96", "128"], "focal"),
+    (["100", "100", "900", "128"], "principal"),
+    (["100", "100", "96"], "4"),
+])
+def test_bad_intrinsics_are_refused(tmp_path, capsys, intrinsics, message):
+    seq = generate(SceneConfig(height=96, width=128, frames=3, motion="linear", dynamic=0, seed=0))
+    write_tum(seq, tmp_path / "scene", video=False)
+    code = wp_pose([str(tmp_path / "scene"), "--intrinsics", *intrinsics, "--out", str(tmp_path / "o")])
+    assert code == 2
+    assert message in capsys.readouterr().err.lower()
+    assert not (tmp_path / "o").exists()
+
+
+def test_missing_and_one_frame_inputs_are_refused(tmp_path, capsys):
+    assert wp_pose([str(tmp_path / "nope.mp4"), "--intrinsics", "1", "1", "1", "1", "--out", str(tmp_path / "o")]) == 2
+    assert "nope.mp4" in capsys.readouterr().err
+    seq = generate(SceneConfig(height=96, width=128, frames=1, motion="linear", dynamic=0, seed=0))
+    write_tum(seq, tmp_path / "one", video=False)
+    assert wp_pose([str(tmp_path / "one"), "--intrinsics", *map(str, seq.intrinsics), "--out", str(tmp_path / "o")]) == 2
+    assert "frame" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_static_camera_gives_identity_poses_with_a_warning(caplog):
+    seq = generate(SceneConfig(height=96, width=128, frames=2, motion="linear", dynamic=0, seed=0))
+    frames = np.repeat(seq.rgb[:1], 12, axis=0)
+    with caplog.at_level(logging.WARNING):
+        res, _ = estimate_poses(frames_from_arrays(frames), Calibration(np.asarray(seq.intrinsics)),
+                                PoseConfig(), progress=False)
+    assert "never moved" in caplog.text
+    assert np.allclose(res.c2w, np.eye(4))
