@@ -9,12 +9,11 @@ from scipy import ndimage
 from _videodepth_data import hololens_clip
 from eval.metrics import depth_metrics
 from videodepth.cvd import CVDConfig, _PairTerms, _Priors, align_prior_scale, optimize_depth
-from videodepth.flow import (DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid,
-                             geometric_flow)
+from videodepth.flow import DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid
 from videodepth.metrics import simulate_ba_init, temporal_consistency
 from wildpose.errors import InputError
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # the suite shares 2 cores; OpenMP spins badly when oversubscribed
 
 
 def _numeric_check(fn, x, analytic, picks, eps=1e-6):

@@ -6,6 +6,7 @@ import errno
 import cv2
 import numpy as np
 import pytest
+import torch
 
 import videodepth.pipeline as vp
 from eval.datasets import load
@@ -19,6 +20,7 @@ from wildpose.io.intrinsics import Calibration
 from wildpose.io.outputs import OutputFolder, PoseResult, write_pose_outputs
 from wildpose.io.preprocess import Preprocessor
 
+torch.set_num_threads(1)  # the suite shares 2 cores; OpenMP spins badly when oversubscribed
 STRIDE, N = 4, 10
 FAST = DepthStageConfig(cvd=CVDConfig(stage1_iters=60, stage2_iters=40), mesh_formats=("ply", "glb"))
 
@@ -59,7 +61,8 @@ def done(shared_data, tmp_path_factory):
 def test_run_depth_writes_every_output(done):
     folder, gt, disps, summary = done
     with np.load(folder / "depth.npz") as d:
-        depth, K = d["depth"], d["intrinsics"]
+        depth = d["depth"]
+        assert d["intrinsics"][0] == pytest.approx(summary["intrinsics_depth"][0])
         assert list(d["frame_indices"]) == list(range(0, STRIDE * N, STRIDE))
         assert d["uncertainty"].shape == depth.shape
     assert depth.shape[1:] == (gt.shape[1] // 2, gt.shape[2] // 2)
@@ -139,3 +142,15 @@ def test_full_disk_leaves_the_folder_unchanged(shared_data, tmp_path, monkeypatc
         run_depth(folder, config=cfg, progress=False)
     assert err.value.errno == errno.ENOSPC
     assert sorted(p.name for p in folder.iterdir()) == before
+
+
+def test_cli_runs_the_depth_stage_alone(done, tmp_path, capsys):
+    from videodepth.cli import main
+
+    folder, *_ = done
+    assert main(["--pose-dir", str(folder), "--overwrite", "--cvd-iters", "5", "5", "--quiet",
+                 "--mesh", "--mesh-formats", "obj", "--export", "colmap"]) == 0
+    assert "frames" in capsys.readouterr().err
+    assert (folder / "mesh.obj").is_file() and (folder / "sparse" / "0" / "cameras.txt").is_file()
+    assert main(["--pose-dir", str(tmp_path / "missing"), "--quiet"]) == 2
+    assert "pose folder not found" in capsys.readouterr().err

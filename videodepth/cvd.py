@@ -39,6 +39,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -62,8 +63,8 @@ class CVDConfig:
         stage1_stride: pixel subgrid step of the pair terms in stage 1 (2 parameters per frame
             need few pixels).
         stage2_iters, stage2_lr: Adam over per-pixel log disparity and u (MegaSaM: 400
-            iterations at 5e-3 on disparity; fewer here, with a higher rate on log disparity
-            and a cosine decay, converge to the same loss level, see BENCHMARKS.md).
+            iterations at 5e-3 on disparity; fewer here, for speed, with a higher rate on
+            log disparity and a cosine decay; BENCHMARKS.md has the accuracy at this setting).
         lr_final: final learning rate as a fraction of the initial one (cosine decay).
         target_refresh: the pair targets (frame j's disparity at the flow target) are
             re-sampled every this many iterations.
@@ -260,7 +261,8 @@ class _PairTerms:
                                    fy * (pt[:, 1] / pt[:, 2] - nv))
                 ok = (pt[:, 2] > cfg.min_rel_depth) & \
                     (miss < cfg.gate_px + cfg.gate_rel * fl.norm(dim=1))
-                p, r, c, u, v, a, t, tu, tv, nu, nv = (q[ok] for q in (p, r, c, u, v, a, t, tu, tv, nu, nv))
+                p, r, c, u, v, a, t, tu, tv, nu, nv = (
+                    q[ok] for q in (p, r, c, u, v, a, t, tu, tv, nu, nv))
                 u0 = tu.floor().clamp(0, w - 2)
                 v0 = tv.floor().clamp(0, h - 2)
                 for key, val in (
@@ -556,8 +558,6 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
     device = torch.device(cfg.device) if cfg.device else torch.device("cpu")
     K_half = scale_intrinsics(intrinsics, (H, W), (h, w))
     K = torch.tensor(K_half, dtype=torch.float32, device=device)
-    import cv2  # local: only the resizing of the frames needs it here
-
     small = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
     gray = torch.from_numpy(small.mean(-1, dtype=np.float32) / 255.0).to(device)
 

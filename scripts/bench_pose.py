@@ -1,0 +1,123 @@
+"""Pose-stage accuracy and speed through the wp-pose code path.
+
+    python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic]
+
+Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
+kitti-06-first51 (driving); generator sequences with exact ground truth for the dynamic
+metrics. Every number comes from the files wp-pose wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from eval.metrics.masks import mask_scores
+from eval.metrics.trajectory import ate
+from wildpose.cli.pose import main as wp_pose
+from wildpose.io import read_image, read_tum
+from wildpose.synth import SceneConfig, generate, write_tum
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def run_cli(args: list[str]) -> float:
+    t = time.perf_counter()
+    if wp_pose(args + ["--quiet"]) != 0:
+        raise RuntimeError(f"wp-pose failed: {args}")
+    return time.perf_counter() - t
+
+
+def hololens(tmp: Path) -> dict:
+    root = SHARED / "hololens-000"
+    out = tmp / "hololens"
+    elapsed = run_cli([str(root / "rgb"), "--intrinsics", str(root / "K.txt"), "--out", str(out)])
+    _, est = read_tum(out / "trajectory.tum")
+    gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
+    info = json.loads((out / "run.json").read_text())
+    kf = np.load(out / "poses.npz")["keyframe_indices"]
+    return {"hololens_ate_m": ate(est, gt).rmse, "hololens_kf_ate_m": ate(est[kf], gt[kf]).rmse,
+            "hololens_fps": len(gt) / elapsed, "hololens_s": elapsed,
+            "hololens_keyframes": int(len(kf)), "hololens_loop_closures": info["counts"]["loop_closures"]}
+
+
+def kitti(tmp: Path) -> dict:
+    root = SHARED / "kitti-06-first51"
+    calib = {}
+    for line in (root / "calib.txt").read_text().splitlines():
+        key, *vals = line.replace(":", " ").split()
+        calib[key] = np.array(vals, dtype=np.float64)
+    P0 = calib["P0"].reshape(3, 4)
+    K = [P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2]]
+    out = tmp / "kitti"
+    elapsed = run_cli([str(root / "image_l"), "--intrinsics", *map(str, K), "--out", str(out)])
+    _, est = read_tum(out / "trajectory.tum")
+    gt34 = np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)
+    gt = np.tile(np.eye(4), (len(gt34), 1, 1))
+    gt[:, :3] = gt34
+    return {"kitti_ate_m": ate(est, gt).rmse, "kitti_fps": len(gt) / elapsed}
+
+
+def synthetic(tmp: Path, name: str, cfg: SceneConfig, masks: bool) -> tuple[float, float | None]:
+    scene = tmp / f"{name}_scene"
+    if not scene.exists():
+        write_tum(generate(cfg), scene, video=False)
+    out = tmp / f"{name}_{'masks' if masks else 'nomasks'}"
+    K = np.loadtxt(scene / "intrinsics.txt", comments="#")
+    run_cli([str(scene), "--intrinsics", *map(str, K), "--out", str(out)] + ([] if masks else ["--no-masks"]))
+    t_gt, gt = read_tum(scene / "groundtruth.txt")
+    _, est = read_tum(out / "trajectory.tum")
+    err = ate(est, gt).rmse
+    iou = None
+    gt_masks = sorted((scene / "masks").glob("*.png"))
+    if masks and cfg.dynamic:
+        pred = np.stack([read_image(p)[..., 0] > 127 for p in sorted((out / "masks").glob("dynamic_*.png"))])
+        true = np.stack([read_image(p)[..., 0] > 127 for p in gt_masks])
+        iou = mask_scores(pred, true).iou
+    return err, iou
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--skip-real", action="store_true")
+    ap.add_argument("--skip-synthetic", action="store_true")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[3, 5])
+    args = ap.parse_args()
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        if not args.skip_real and SHARED.is_dir():
+            out.update(hololens(tmp))
+            out.update(kitti(tmp))
+        if not args.skip_synthetic:
+            ratios, ious, penalties = [], [], []
+            for seed in args.seeds:
+                dyn = SceneConfig(height=240, width=320, frames=90, motion="handheld", dynamic=3,
+                                  coverage=0.3, seed=seed)
+                e_m, iou = synthetic(tmp, f"dyn{seed}", dyn, True)
+                e_n, _ = synthetic(tmp, f"dyn{seed}", dyn, False)
+                ratios.append(e_m / e_n)
+                ious.append(iou)
+                sta = SceneConfig(height=240, width=320, frames=90, motion="handheld", dynamic=0, seed=seed)
+                s_m, _ = synthetic(tmp, f"sta{seed}", sta, True)
+                s_n, _ = synthetic(tmp, f"sta{seed}", sta, False)
+                penalties.append(s_m / s_n)
+            out.update(dynamic_ate_ratio=float(np.mean(ratios)), dynamic_ate_ratios=ratios,
+                       dynamic_mask_iou=float(np.mean(ious)), static_mask_penalty=float(np.mean(penalties)),
+                       static_mask_penalties=penalties,
+                       synthetic="240x320, 90 frames, handheld; dynamic: 3 objects, 30 % coverage")
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
