@@ -41,6 +41,10 @@ class PoseConfig:
     device: str = "cpu"
     target_area: int = 384 * 512
     """Working resolution: H * W about this, aspect kept."""
+    threads: int | None = 1
+    """torch intra-op threads on CPU (None: torch's default). The tracker's tensors are small,
+    so one thread loses little, and it avoids the spin-wait stalls of several OpenMP threads
+    on a machine whose cores are busy with other work."""
     dis: DISConfig = field(default_factory=DISConfig)
     mask: MaskConfig = field(default_factory=MaskConfig)
 
@@ -77,6 +81,8 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
                    progress: bool = True) -> tuple[TrackResult, Preprocessor]:
     """Run the tracker over ``source`` (two passes: tracking, then the filler)."""
     cfg = config or PoseConfig()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     source.check_min_frames(2)
     operator, masker, multiple = _frontend(cfg)
     pre = Preprocessor(calib, source.input_size, target_area=cfg.target_area, multiple=multiple)

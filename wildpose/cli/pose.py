@@ -35,6 +35,8 @@ def add_input_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--weights", help="wildpose_v0.pth (learned frontend)")
     ap.add_argument("--backbone", help="MASt3R checkpoint (learned frontend)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="CPU threads for torch (0: torch's default)")
     ap.add_argument("--no-masks", action="store_true", help="do not weight BA by motion masks")
     ap.add_argument("--no-loop-closure", action="store_true")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
@@ -43,7 +45,7 @@ def add_input_arguments(ap: argparse.ArgumentParser) -> None:
 
 def pose_config(args) -> PoseConfig:
     cfg = PoseConfig(frontend=args.frontend, weights=args.weights, backbone=args.backbone,
-                     device=args.device)
+                     device=args.device, threads=args.threads or None)
     cfg.tracker.use_masks = not args.no_masks
     cfg.tracker.loop_closure = not args.no_loop_closure
     return cfg
