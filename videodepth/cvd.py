@@ -83,7 +83,7 @@ class CVDConfig:
         edge_sigma: edge-aware normal weight ``exp(-|grad I| / edge_sigma)`` (I in [0, 1]).
         window, overlap: frames per optimisation window and frames shared by consecutive
             windows (memory grows with ``window``, not with the video length).
-        device: ``"cpu"``, ``"cuda"``, ...; None = the device of the given tensors (CPU for numpy).
+        device: ``"cpu"``, ``"cuda"``, ...; None = CPU. Flows (OpenCV) always run on the CPU.
     """
 
     flow: FlowConfig = field(default_factory=FlowConfig)

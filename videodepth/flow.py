@@ -9,7 +9,7 @@ them and because the depth optimiser uses each direction as a constraint on its 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -17,7 +17,7 @@ import numpy as np
 from wildpose.errors import InputError
 
 __all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "geometric_flow",
-           "compute_step_flows", "n_pairs"]
+           "compute_step_flows"]
 
 
 class FlowProvider(Protocol):
@@ -189,7 +189,3 @@ def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowC
             progress(2 * (n - s))
     return out
 
-
-def n_pairs(n_frames: int, steps: Sequence[int]) -> int:
-    """Number of directed flow pairs for a clip of ``n_frames``."""
-    return sum(2 * (n_frames - s) for s in steps if s < n_frames)

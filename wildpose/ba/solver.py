@@ -196,9 +196,9 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
         L = int(counts.max()) + 1
 
         def sum_per_frame(x):  # [E, ...] -> [D, ...]
-            out = x.new_zeros((num_d, L - 1) + x.shape[1:])
-            out[dvar, slot] = x
-            return out.sum(1)
+            out = x.new_zeros((num_d * (L - 1),) + x.shape[1:])
+            out.index_copy_(0, dvar * (L - 1) + slot, x)
+            return out.reshape((num_d, L - 1) + x.shape[1:]).sum(1)
 
         wJd = wt * Jd  # [E, 2hw, 1]
         C = sum_per_frame((wJd * Jd).reshape(ne, hw, 2).sum(-1))
@@ -215,14 +215,14 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
         # its s-th out-edge.
         Bj = (Jj * wJd).reshape(ne, hw, 2, 6).sum(2)  # [E, hw, 6]
         Bi = -torch.bmm(Bj, adj)
-        B = torch.zeros(num_d, hw, L, 6, dtype=dt, device=dev)
-        B[dvar, :, slot + 1] = Bj
-        B[:, :, 0] = sum_per_frame(Bi)
+        # Slots of fixed poses keep their values: every product with them is dropped below.
+        B = torch.zeros(num_d * L, hw, 6, dtype=dt, device=dev)
+        B.index_copy_(0, dvar * L + 1 + slot, Bj)
+        B[::L] = sum_per_frame(Bi)
         bpose = torch.full((num_d, L), -1, dtype=torch.long, device=dev)
         bpose[:, 0] = pvar[dframes]
         bpose[dvar, slot + 1] = pvar[jj]
-        B = B * (bpose >= 0)[:, None, :, None]
-        Bf = B.reshape(num_d, hw, L * 6)
+        Bf = B.reshape(num_d, L, hw, 6).transpose(1, 2).reshape(num_d, hw, L * 6)
 
         # Schur complement: subtract B Q B^T per disparity frame, all slot pairs at once.
         S = (Bf * Q[..., None]).transpose(1, 2) @ Bf  # [D, 6L, 6L]
