@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # The main job on the built-in example: a generated dynamic scene (3 moving objects,
-# handheld camera), then poses + motion masks, evaluated against the exact ground truth.
-# Safe to run again: outputs go to out/example (replaced).
+# handheld camera) written in the TUM layout with exact ground truth, then wp-depth (poses,
+# motion masks, consistent depth, fused mesh, COLMAP + nerfstudio exports), then a score
+# against the ground truth. Safe to run again: everything goes to out/example (replaced).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+[ "${SKIP_SETUP:-0}" = 1 ] || bash scripts/setup.sh
 OUT=${OUT:-out/example}
 mkdir -p "$OUT"
-wp-synth --motion handheld --dynamic 3 --frames 90 --seed 7 --height 240 --width 320 \
+wp-synth --motion handheld --dynamic 3 --coverage 0.25 --frames 60 --seed 7 --height 240 --width 320 \
   --out "$OUT/scene" --overwrite
-read -r FX FY CX CY < <(grep -v '^#' "$OUT/scene/intrinsics.txt" | head -1)
-wp-pose "$OUT/scene/rgb.mp4" --intrinsics "$FX" "$FY" "$CX" "$CY" --out "$OUT/pose" --overwrite
-python3 scripts/score_example.py "$OUT/scene" "$OUT/pose"
+wp-depth "$OUT/scene" --intrinsics "$OUT/scene/intrinsics.txt" --out "$OUT/result" \
+  --mesh --export colmap,nerfstudio --overwrite
+python3 scripts/score_example.py "$OUT/scene" "$OUT/result"

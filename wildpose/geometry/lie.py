@@ -52,6 +52,12 @@ def quat_mul(a: Tensor, b: Tensor) -> Tensor:
     return torch.cat([v, w], dim=-1)
 
 
+def _unit(q: Tensor) -> Tensor:
+    # Long chains of compositions (tracking thousands of frames in float32) would otherwise
+    # let the norm drift away from one.
+    return q / q.norm(dim=-1, keepdim=True)
+
+
 def quat_rotate(q: Tensor, x: Tensor) -> Tensor:
     """Rotate points x [..., 3] by unit quaternions q [..., 4] (broadcasting)."""
     qv, qw = q[..., :3], q[..., 3:]
@@ -189,7 +195,7 @@ def se3_mul(a: Tensor, b: Tensor) -> Tensor:
     """Composition a * b of SE3 elements [..., 7] (broadcasting)."""
     ta, qa = a[..., :3], a[..., 3:7]
     tb, qb = b[..., :3], b[..., 3:7]
-    return torch.cat([quat_rotate(qa, tb) + ta, quat_mul(qa, qb)], dim=-1)
+    return torch.cat([quat_rotate(qa, tb) + ta, _unit(quat_mul(qa, qb))], dim=-1)
 
 
 def se3_inv(T: Tensor) -> Tensor:
@@ -269,7 +275,7 @@ def sim3_log(T: Tensor) -> Tensor:
 def sim3_mul(a: Tensor, b: Tensor) -> Tensor:
     """Composition a * b of Sim3 elements [..., 8] (broadcasting)."""
     t = a[..., 7:8] * quat_rotate(a[..., 3:7], b[..., :3]) + a[..., :3]
-    return torch.cat([t, quat_mul(a[..., 3:7], b[..., 3:7]), a[..., 7:8] * b[..., 7:8]], dim=-1)
+    return torch.cat([t, _unit(quat_mul(a[..., 3:7], b[..., 3:7])), a[..., 7:8] * b[..., 7:8]], dim=-1)
 
 
 def sim3_inv(T: Tensor) -> Tensor:
