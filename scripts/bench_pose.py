@@ -50,11 +50,9 @@ def hololens(tmp: Path) -> dict:
 
 def kitti(tmp: Path) -> dict:
     root = SHARED / "kitti-06-first51"
-    calib = {}
-    for line in (root / "calib.txt").read_text().splitlines():
-        key, *vals = line.replace(":", " ").split()
-        calib[key] = np.array(vals, dtype=np.float64)
-    P0 = calib["P0"].reshape(3, 4)
+    # calib.txt: one 3x4 projection matrix per line (optionally "P0:"-labelled); P0 = left.
+    first = (root / "calib.txt").read_text().splitlines()[0].split(":")[-1]
+    P0 = np.array(first.split(), dtype=np.float64).reshape(3, 4)
     K = [P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2]]
     out = tmp / "kitti"
     elapsed = run_cli([str(root / "image_l"), "--intrinsics", *map(str, K), "--out", str(out)])

@@ -203,8 +203,8 @@ def test_padding_crop_batching_and_encode_cache(monkeypatch):
     torch.testing.assert_close(batched[0], batched[2])
     with pytest.raises(InputError, match="multiple of 8"):
         op.encode(torch.rand(3, 60, 88))
-    del fi["image"]
-    with pytest.raises(InputError, match="'image'"):
+    del fi["image_hw"]
+    with pytest.raises(InputError, match="'image_hw'"):
         mk.init_edges(fi, fj)
 
 

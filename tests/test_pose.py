@@ -106,3 +106,27 @@ def test_static_camera_gives_identity_poses_with_a_warning(caplog):
                                 PoseConfig(), progress=False)
     assert "never moved" in caplog.text
     assert np.allclose(res.c2w, np.eye(4))
+
+
+def test_learned_frontend_runs_through_wp_pose(tmp_path):
+    """Random tiny networks in the published layouts, through the command-line path (the
+    poses are meaningless; the plumbing is what is tested)."""
+    import torch
+
+    from wildpose.nets.checkpoint import save_checkpoint
+    from wildpose.nets.mast3r import MASt3RBackbone, MASt3RConfig
+    from wildpose.nets.model import WildPoseConfig, WildPoseNet
+
+    torch.manual_seed(0)
+    save_checkpoint(WildPoseNet(WildPoseConfig.tiny()), tmp_path / "wp.pth")
+    save_checkpoint(MASt3RBackbone(MASt3RConfig.tiny()), tmp_path / "bb.pth")
+    seq = generate(SceneConfig(height=120, width=160, frames=30, motion="lateral", dynamic=1, seed=2))
+    write_tum(seq, tmp_path / "scene", video=False)
+    out = tmp_path / "out"
+    assert wp_pose([str(tmp_path / "scene"), "--intrinsics", *map(str, seq.intrinsics), "--out", str(out),
+                    "--frontend", "learned", "--weights", str(tmp_path / "wp.pth"),
+                    "--backbone", str(tmp_path / "bb.pth"), "--quiet"]) == 0
+    poses = np.load(out / "poses.npz")
+    assert poses["c2w"].shape == (30, 4, 4) and np.isfinite(poses["c2w"]).all()
+    assert len(poses["keyframe_indices"]) >= 2
+    assert np.load(out / "edges.npz")["masks"].shape[0] > 0

@@ -91,7 +91,8 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
     tracker = Tracker(pre.intrinsics, pre.working_size, operator, masker, depth_prior, cfg.tracker)
     bar = _progress(progress, len(source), "tracking")
     for frame in source:
-        tracker.track(frame.index, frame.timestamp, pre(frame.rgb))
+        with torch.no_grad():  # inference: the learned networks need no autograd graph
+            tracker.track(frame.index, frame.timestamp, pre(frame.rgb))
         bar.update(1)
         bar.set_postfix(keyframes=len(tracker.store), refresh=False)
     bar.close()
@@ -102,7 +103,8 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
             bar.update(1)
             yield frame.index, frame.timestamp, pre(frame.rgb)
 
-    result = tracker.finish(again())
+    with torch.no_grad():
+        result = tracker.finish(again())
     bar.close()
     return result, pre
 

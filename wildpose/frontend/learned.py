@@ -224,7 +224,8 @@ class LearnedUpdateOperator(UpdateOperator):
 class LearnedMotionMasker(MotionMasker):
     """WildPose's motion-mask detector (see the module docstring).
 
-    Per-frame features: ``mast3r_tokens`` [enc_dim, gh, gw] (the cached encoder tokens).
+    Per-frame features: ``mast3r_tokens`` [enc_dim, gh, gw] (the cached encoder tokens) and
+    ``image_hw`` [2] (the working image size).
     Per-edge state: ``mask`` [E, h, w], sigmoid of the head's logits (1 = static).
     """
 
@@ -236,13 +237,15 @@ class LearnedMotionMasker(MotionMasker):
 
     def encode(self, image: Tensor) -> Features:
         _check_image(image, "LearnedMotionMasker.encode")
-        return {"mast3r_tokens": self.features.tokens(image)}
+        # The image size (not the image) is kept: the mask head's output is cropped to it.
+        return {"mast3r_tokens": self.features.tokens(image),
+                "image_hw": torch.tensor(image.shape[-2:])}
 
     def init_edges(self, frames_i: Features, frames_j: Features) -> Features:
         who = "LearnedMotionMasker.init_edges"
         ti, tj = _need(frames_i, "mast3r_tokens", who), _need(frames_j, "mast3r_tokens", who)
-        image = _need(frames_i, "image", who)
-        h, w = image.shape[-2] // 8, image.shape[-1] // 8
+        size = _need(frames_i, "image_hw", who)[0]
+        h, w = int(size[0]) // 8, int(size[1]) // 8
         grid = tuple(ti.shape[-2:])
         levels = self.net.config.mask.levels
         masks = []
