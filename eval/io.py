@@ -10,8 +10,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +17,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from wildpose.errors import InputError, MissingInputError
+from wildpose.io.atomic import atomic_write_bytes, atomic_write_text
+from wildpose.io.outputs import write_tum
 
 __all__ = [
     "Prediction",
@@ -33,25 +33,6 @@ __all__ = [
     "tum_to_c2w",
     "write_tum",
 ]
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Atomic UTF-8 text write (see :func:`atomic_write_bytes`)."""
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def nearest_rotation(m: np.ndarray) -> np.ndarray:
@@ -142,17 +123,6 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
         return t, tum_to_c2w(data[:, 1:])
     except ValueError as e:
         raise InputError(f"{path}: bad quaternion ({e})") from None
-
-
-def write_tum(path: Path, timestamps: np.ndarray, c2w: np.ndarray) -> None:
-    """Write ``[N]`` timestamps and ``[N, 4, 4]`` c2w poses as a TUM trajectory (atomic)."""
-    timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
-    rows = c2w_to_tum(c2w)
-    if len(rows) != len(timestamps):
-        raise InputError(f"write_tum({path}): {len(timestamps)} timestamps for {len(rows)} poses")
-    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world)"]
-    lines += [f"{t:.6f} " + " ".join(f"{v:.9f}" for v in r) for t, r in zip(timestamps, rows)]
-    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 @dataclass

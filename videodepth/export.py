@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from wildpose.errors import InputError
 
-from .atomic import atomic_path, atomic_write_text
+from wildpose.io.atomic import atomic_path, atomic_write_text
 from .fusion import PointCloud, _open3d
 
 __all__ = ["DEPTH_PNG_SCALE", "write_depth_png", "read_depth_png", "write_depth_npz",

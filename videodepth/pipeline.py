@@ -37,7 +37,7 @@ from wildpose.errors import InputError, MissingInputError, OutputExistsError
 from .cvd import CVDConfig, _windows, align_prior_scale, optimize_depth, scale_intrinsics
 from .export import (write_colmap_text, write_depth_npz, write_depth_png, write_mesh,
                      write_ply_points, write_preview_video, write_transforms_json)
-from .atomic import atomic_path, atomic_write_text
+from wildpose.io.atomic import atomic_path, atomic_write_text
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
 
 __all__ = ["DepthStageConfig", "run_depth", "propagate_keyframe_disparity", "DEPTH_OUTPUTS"]

@@ -15,7 +15,6 @@ import shutil
 import tempfile
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .atomic import atomic_open
 from ..errors import InputError, MissingInputError, OutputExistsError
 from .intrinsics import resize_intrinsics
 
@@ -83,23 +83,9 @@ class OutputFolder:
         return False
 
 
-@contextmanager
-def _atomic_open(path: str | Path) -> Iterator[io.BufferedWriter]:
-    """A binary file object whose content replaces ``path`` only if the block succeeds."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def save_npz(path: str | Path, **arrays) -> None:
     """Writes arrays to an uncompressed ``.npz`` at ``path`` (exactly that name), atomically."""
-    with _atomic_open(path) as f:
+    with atomic_open(path) as f:
         np.savez(f, **{k: _np(v) for k, v in arrays.items()})
 
 
@@ -116,7 +102,7 @@ def save_png(path: str | Path, array) -> None:
     ok, buf = cv2.imencode(".png", a)
     if not ok:
         raise InputError(f"save_png {path}: PNG encoding failed")
-    with _atomic_open(path) as f:
+    with atomic_open(path) as f:
         f.write(buf.tobytes())
 
 
@@ -124,7 +110,7 @@ def save_json(path: str | Path, obj: Any) -> None:
     """Writes strict JSON atomically; numpy values, paths and dataclasses are converted, and
     NaN / inf become null."""
     text = json.dumps(_jsonable(obj), indent=2, allow_nan=False)
-    with _atomic_open(path) as f:
+    with atomic_open(path) as f:
         f.write((text + "\n").encode())
 
 
@@ -139,12 +125,18 @@ def write_tum(path: str | Path, timestamps, c2w) -> None:
     if t.shape != (len(c2w),) or not np.isfinite(t).all():
         raise InputError(f"write_tum {path}: need {len(c2w)} finite timestamps, got "
                          f"{list(t.shape)}")
+    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world)"] + tum_lines(t, c2w)
+    with atomic_open(path) as f:
+        f.write(("\n".join(lines) + "\n").encode())
+
+
+def tum_lines(timestamps, c2w) -> list[str]:
+    """TUM lines ``timestamp tx ty tz qx qy qz qw`` (qw >= 0) of [N] timestamps and
+    [N, 4, 4] camera-to-world poses, at full float64 precision."""
+    c2w = np.asarray(c2w, dtype=np.float64)
     q = Rotation.from_matrix(c2w[:, :3, :3]).as_quat(canonical=True)
     rows = np.concatenate([c2w[:, :3, 3], q], axis=1)
-    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world)"]
-    lines += [f"{ti:.9f} " + " ".join(f"{x:.17g}" for x in row) for ti, row in zip(t, rows)]
-    with _atomic_open(path) as f:
-        f.write(("\n".join(lines) + "\n").encode())
+    return [f"{ti:.9f} " + " ".join(f"{x:.17g}" for x in row) for ti, row in zip(timestamps, rows)]
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -208,7 +200,7 @@ def plot_trajectory(path: str | Path, c2w, keyframe_mask=None, gt_c2w=None) -> N
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    with _atomic_open(path) as f:
+    with atomic_open(path) as f:
         f.write(buf.getvalue())
 
 

@@ -25,19 +25,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from wildpose.errors import OutputExistsError
+from wildpose.io.outputs import tum_lines
 from wildpose.synth.sequence import SynthSequence
 
 DEPTH_SCALE = 5000.0
-
-
-def tum_lines(timestamps: np.ndarray, c2w: np.ndarray) -> list[str]:
-    """TUM trajectory lines ``timestamp tx ty tz qx qy qz qw`` of camera-to-world poses."""
-    quat = Rotation.from_matrix(c2w[:, :3, :3]).as_quat()  # (x, y, z, w)
-    return [f"{t:.6f} " + " ".join(f"{x:.9f}" for x in np.concatenate([p[:3, 3], q]))
-            for t, p, q in zip(timestamps, c2w, quat)]
 
 
 def depth_to_png16(depth: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
-"""Atomic file writing for writers that want a path (OpenCV, Open3D, numpy).
+"""Atomic file writing, the one place for it in the toolkit.
 
-:func:`atomic_path` yields a temporary sibling with the same suffix (libraries pick the
+:func:`atomic_path` (for writers that want a path: OpenCV, Open3D, numpy) yields a temporary sibling with the same suffix (libraries pick the
 format from it) and renames it onto the target only when the block succeeds, so a crash or
 a full disk never leaves a half-written file in place of a good one.
 """
@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_path", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_open", "atomic_write_bytes", "atomic_write_text"]
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -49,7 +49,20 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
+@contextlib.contextmanager
+def atomic_open(path: str | Path) -> Iterator:
+    """A binary file object whose content replaces ``path`` only if the block succeeds."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            yield f
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_open(path) as f:
+        f.write(data)
+
+
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Write UTF-8 ``text`` to ``path`` atomically."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(text, encoding="utf-8")
+    atomic_write_bytes(path, text.encode("utf-8"))
