@@ -77,7 +77,7 @@ def _keyframe_static(tracker) -> np.ndarray:
     """Mean over each keyframe's out-edges of the final motion masks (1 where none)."""
     n = len(tracker.store)
     out = np.ones((n, tracker.h, tracker.w), dtype=np.float32)
-    if not hasattr(tracker, "global_edges") or tracker.global_edges[2] is None:
+    if tracker.global_edges is None or tracker.global_edges[2] is None:
         return out
     ii, _, masks = tracker.global_edges
     s = torch.zeros(n, tracker.h, tracker.w).index_add(0, ii, masks.float())

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from ..ba import BAConfig, bundle_adjust
 from ..frontend.base import DepthPrior, MotionMasker, UpdateOperator
-from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul, se3_to_matrix
+from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul
 from ..geometry.projective import projective_transform
 from .config import TrackerConfig
 from .edges import frame_distance, proximity_edges
@@ -108,6 +108,8 @@ class Tracker:
                        "loop_closures": 0, "global_ba": 0}
         self.timings: dict[str, float] = {}
         self._since_backend = 0
+        # (ii, jj, masks) of the latest global BA's graph: the final one is the output graph.
+        self.global_edges: tuple[Tensor, Tensor, Tensor | None] | None = None
 
     # ------------------------------------------------------------------ public API
     def track(self, frame_index: int, timestamp: float, image: np.ndarray) -> None:
@@ -387,7 +389,7 @@ class Tracker:
         order = np.argsort(fidx, kind="stable")
         pos = {f: k for k, f in enumerate(fidx[order])}
         kf_pos = np.array([pos[f] for f in store.frame_index], dtype=np.int64)
-        if hasattr(self, "global_edges"):
+        if self.global_edges is not None and self.global_edges[2] is not None:
             ii, jj, masks = self.global_edges
         else:
             ii = jj = torch.zeros(0, dtype=torch.long)
@@ -398,9 +400,6 @@ class Tracker:
             static_prob=static_all[order], edge_ii=ii.numpy(), edge_jj=jj.numpy(),
             edge_masks=masks.numpy().astype(np.float16), counts=dict(self.counts),
             timings=dict(self.timings))
-
-    def keyframe_c2w(self) -> np.ndarray:
-        return se3_to_matrix(se3_inv(self.store.poses)).double().numpy()
 
     class _Timer:
         def __init__(self, timings, name):
