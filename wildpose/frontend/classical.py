@@ -163,9 +163,9 @@ class DISFlowOperator(UpdateOperator):
 class MaskConfig:
     """Settings of :class:`ResidualMotionMasker`."""
 
-    k_sigma: float = 1.5
+    k_sigma: float = 2.0
     """A residual of k_sigma robust standard deviations is half-way between static and moving."""
-    min_threshold: float = 0.25
+    min_threshold: float = 0.3
     """Floor of that half-way residual (1/8 px), so converged static edges are not split
     by flow noise."""
     sharpness: float = 4.0
