@@ -1,6 +1,6 @@
 """Weight-free implementations of the learned contracts.
 
-- :class:`DISFlowOperator`: OpenCV DIS optical flow at half working resolution, initialised
+- :class:`DISFlowOperator`: OpenCV DIS optical flow at half working resolution (by default), initialised
   from the geometry-induced flow, with forward-backward and photometric confidence, pooled
   to 1/8 resolution. It is recomputed when the induced flow has moved away from the flow it
   was initialised with, so it follows the BA like the learned operator's iterations do.
@@ -35,8 +35,10 @@ class DISConfig:
 
     preset: str = "medium"
     """OpenCV DIS preset: ultrafast, fast or medium."""
+    downsample: int = 2
+    """DIS runs at working resolution / downsample (1, 2 or 4)."""
     fb_sigma: float = 1.0
-    """Forward-backward error (half-res px) at which confidence falls to exp(-1)."""
+    """Forward-backward error (px of the DIS resolution) at which confidence falls to exp(-1)."""
     photo_sigma: float = 0.08
     """Photometric error (intensity in [0, 1]) at which confidence falls to exp(-1)."""
     refresh_px: float = 1.5
@@ -46,10 +48,10 @@ class DISConfig:
     """Constant disparity damping eta."""
 
 
-def _gray_half(image: Tensor) -> np.ndarray:
-    """[3, H, W] float in [0, 1] -> [H/2, W/2] uint8 grey (area averaged)."""
+def _gray(image: Tensor, factor: int) -> np.ndarray:
+    """[3, H, W] float in [0, 1] -> [H/factor, W/factor] uint8 grey (area averaged)."""
     g = (0.299 * image[0] + 0.587 * image[1] + 0.114 * image[2])[None, None]
-    g = F.avg_pool2d(g, 2)[0, 0]
+    g = F.avg_pool2d(g, factor)[0, 0]
     return (g.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
 
 
@@ -77,17 +79,21 @@ class DISFlowOperator(UpdateOperator):
         self.cfg = config or DISConfig()
         if self.cfg.preset not in _PRESETS:
             raise ValueError(f"unknown DIS preset {self.cfg.preset!r}; choose {sorted(_PRESETS)}")
+        if self.cfg.downsample not in (1, 2, 4):
+            raise ValueError(f"DISConfig.downsample must be 1, 2 or 4, got {self.cfg.downsample}")
         self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.cfg.preset])
+        self._pool = 8 // self.cfg.downsample  # flow pixels per 1/8-res cell
 
     def encode(self, image: Tensor) -> Features:
-        return {"gray_half": torch.from_numpy(_gray_half(image))}
+        return {"gray": torch.from_numpy(_gray(image, self.cfg.downsample))}
     # The tracker adds "frame_index" (a 0-d long tensor) to every frame's features.
 
     def init_edges(self, frames_i: Features, frames_j: Features) -> Features:
         # Flows are computed lazily by the first update, initialised from the induced flow.
-        e = frames_i["gray_half"].shape[0]
-        hh, wh = frames_i["gray_half"].shape[1:]
-        empty = torch.zeros(e, hh // 4, wh // 4, 2)
+        e = frames_i["gray"].shape[0]
+        hg, wg = frames_i["gray"].shape[1:]
+        p = self._pool
+        empty = torch.zeros(e, hg // p, wg // p, 2)
         return {"target": empty, "weight": empty.clone(), "init": empty.clone(),
                 "computed": torch.zeros(e, dtype=torch.bool)}
 
@@ -119,16 +125,17 @@ class DISFlowOperator(UpdateOperator):
         position = {(fid_i[e], fid_j[e]): e for e in todo}
         done: set[int] = set()
 
-        def half_res_init(e):
+        def dis_init(e):
             flow8 = coords8[e] - grid8
-            up = F.interpolate(flow8.permute(2, 0, 1)[None], scale_factor=4, mode="bilinear",
-                               align_corners=False)[0].permute(1, 2, 0)
-            return (4 * up).numpy()
+            up = F.interpolate(flow8.permute(2, 0, 1)[None], scale_factor=self._pool,
+                               mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
+            return (self._pool * up).numpy()
 
         def store(e, fwd, bwd, src, dst):
             conf = self._confidence(src, dst, fwd, bwd)
-            f8 = F.avg_pool2d(torch.from_numpy(fwd).permute(2, 0, 1)[None], 4)[0].permute(1, 2, 0) / 4
-            c8 = F.avg_pool2d(torch.from_numpy(conf)[None, None], 4)[0, 0]
+            p = self._pool
+            f8 = F.avg_pool2d(torch.from_numpy(fwd).permute(2, 0, 1)[None], p)[0].permute(1, 2, 0) / p
+            c8 = F.avg_pool2d(torch.from_numpy(conf)[None, None], p)[0, 0]
             state["target"][e] = grid8 + f8
             state["weight"][e] = c8[..., None].expand(h, w, 2)
             state["init"][e] = coords8[e]
@@ -138,18 +145,18 @@ class DISFlowOperator(UpdateOperator):
         for e in todo:
             if e in done:
                 continue
-            src = frames_i["gray_half"][e].numpy()
-            dst = frames_j["gray_half"][e].numpy()
-            fwd = dis_flow(self._dis, src, dst, half_res_init(e))
+            src = frames_i["gray"][e].numpy()
+            dst = frames_j["gray"][e].numpy()
+            fwd = dis_flow(self._dis, src, dst, dis_init(e))
             rev = position.get((fid_j[e], fid_i[e]))
-            bwd = dis_flow(self._dis, dst, src, half_res_init(rev) if rev is not None else -fwd)
+            bwd = dis_flow(self._dis, dst, src, dis_init(rev) if rev is not None else -fwd)
             store(e, fwd, bwd, src, dst)
             if rev is not None and rev not in done:
                 store(rev, bwd, fwd, dst, src)
         return state
 
     def _confidence(self, src, dst, fwd, bwd) -> np.ndarray:
-        """Per half-res pixel confidence in [0, 1] from forward-backward and photometric
+        """Per DIS-resolution pixel confidence in [0, 1] from forward-backward and photometric
         consistency; 0 where the flow leaves the image."""
         bwd_at = _sample(bwd, fwd)
         fb = np.linalg.norm(fwd + bwd_at, axis=-1)
