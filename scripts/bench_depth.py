@@ -7,17 +7,21 @@ Sequences:
   "stride 10"), 540x360 input, CVD at 270x180; static scene.
 - generator sequences (wildpose.synth) with moving objects.
 
-Initialisation (``"init"`` in the JSON): until the pose stage runs here, the poses are the
-ground truth and the initial disparity is simulated BA output (ground-truth depth
-area-downsampled to 1/8, smooth 15 % log-depth noise, 10 % per-frame scale error; see
-``videodepth.metrics.simulate_ba_init``); the static probability is the ground-truth motion
-mask at 1/8 resolution for generator scenes, all-static for hololens. ``make_inputs`` is the
-one place to switch to real ``wp-pose`` output.
+Initialisation (``"init"`` in the JSON), chosen by ``--init``:
+- ``simulated`` (default): the poses are the ground truth and the initial disparity is
+  simulated BA output (ground-truth depth area-downsampled to 1/8, smooth 15 % log-depth
+  noise, 10 % per-frame scale error; see ``videodepth.metrics.simulate_ba_init``); the static
+  probability is the ground-truth motion mask at 1/8 for generator scenes, all-static for
+  hololens.
+- ``wp-pose``: the real pose stage on the same frames gives the poses, the BA disparity
+  (propagated to every frame, as ``wp-depth`` does) and the static probability; the ground
+  truth is scaled into the reconstruction by the Sim(3) trajectory alignment.
 
 Metrics: Abs.Rel, delta < 1.25, log-RMSE against ground truth with one median-based
 scale-and-shift per sequence (eval.metrics, MegaSaM protocol), at the ground truth's
-resolution (predictions upsampled bilinearly); temporal consistency with the ground-truth
-poses on static ground-truth pixels; mesh Chamfer distance (cm) between the TSDF mesh of the
+resolution (predictions upsampled bilinearly); temporal consistency with the poses the
+optimiser used (ground truth, or wp-pose's with ``--init wp-pose``) on static ground-truth
+pixels; mesh Chamfer distance (cm) between the TSDF mesh of the
 optimised depth and the TSDF mesh of ground-truth depth, both with the same poses and masks.
 """
 
@@ -71,9 +75,35 @@ def make_inputs(name: str, args) -> dict:
         seq = generate(SceneConfig(height=240, width=320, frames=args.synth_frames, seed=seed,
                                    dynamic=2))
         rgb, gt, dynamic, c2w, K = seq.rgb, seq.depth, seq.dynamic_mask, seq.c2w, seq.intrinsics
+    K = np.asarray(K, np.float64)
+    if args.init == "wp-pose":
+        return _wp_pose_inputs(rgb, gt, dynamic, c2w, K)
     init = simulate_ba_init(gt, factor=8, noise=0.15, scale_jitter=0.1, seed=args.seed)
-    return {"rgb": rgb, "gt": gt, "dynamic": dynamic, "c2w": c2w, "K": np.asarray(K, np.float64),
+    return {"rgb": rgb, "gt": gt, "dynamic": dynamic, "c2w": c2w, "K": K,
             "init": init, "static_prob": 1.0 - _down_mask(dynamic, 8)}
+
+
+def _wp_pose_inputs(rgb, gt, dynamic, gt_c2w, K) -> dict:
+    """The real pipeline's inputs: poses, BA disparity (propagated to every frame) and
+    static probability from the pose stage. Its reconstruction has its own scale, so the
+    ground truth is brought into it by the Sim(3) that aligns the trajectories, which keeps
+    the depth metrics (median scale and shift) and the temporal check meaningful."""
+    from eval.metrics.trajectory import align_trajectory
+    from videodepth.pipeline import propagate_keyframe_disparity
+    from wildpose.io import Calibration, frames_from_arrays
+    from wildpose.pipeline import estimate_poses
+    from wildpose.tracker.tracker import intrinsics_eighth
+
+    res, pre = estimate_poses(frames_from_arrays(rgb), Calibration(K), progress=False)
+    # The BA maps cover the working crop (a few pixels smaller than the input at most);
+    # the optimiser resamples them onto the input frames' grid.
+    K8 = intrinsics_eighth(torch.as_tensor(pre.intrinsics)).numpy()
+    init = propagate_keyframe_disparity(res.keyframe_disps, res.keyframe_positions, res.c2w, K8)
+    # Express the ground truth in the reconstruction's frame and scale.
+    _, _, _, s = align_trajectory(res.c2w, gt_c2w)
+    c2w = res.c2w.copy()
+    return {"rgb": rgb, "gt": gt / s, "dynamic": dynamic, "c2w": c2w, "K": K,
+            "init": init, "static_prob": res.static_prob}
 
 
 def evaluate(name: str, args, cfg: CVDConfig, mesh: bool) -> dict:
@@ -118,10 +148,13 @@ def main() -> None:
     ap.add_argument("--stage2-iters", type=int, default=CVDConfig.stage2_iters)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init", choices=["simulated", "wp-pose"], default="simulated",
+                    help="initial poses/disparity: GT poses + degraded GT depth, or the real pose stage")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = CVDConfig(stage1_iters=args.stage1_iters, stage2_iters=args.stage2_iters)
-    result = {"init": INIT, "threads": args.threads,
+    result = {"init": INIT if args.init == "simulated" else "wp-pose (weight-free frontend)",
+              "threads": args.threads,
               "config": {"stage1_iters": cfg.stage1_iters, "stage2_iters": cfg.stage2_iters,
                          "steps": list(cfg.flow.steps)},
               "sequences": {}}
