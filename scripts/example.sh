@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 [ "${SKIP_SETUP:-0}" = 1 ] || bash scripts/setup.sh
 OUT=${OUT:-out/example}
 mkdir -p "$OUT"
-wp-synth --motion handheld --dynamic 3 --coverage 0.25 --frames 60 --seed 7 --height 240 --width 320 \
+wp-synth --motion handheld --dynamic 3 --coverage 0.25 --frames 40 --seed 7 --height 240 --width 320 \
   --out "$OUT/scene" --overwrite
 wp-depth "$OUT/scene" --intrinsics "$OUT/scene/intrinsics.txt" --out "$OUT/result" \
   --mesh --export colmap,nerfstudio --overwrite
