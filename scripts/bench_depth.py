@@ -146,16 +146,24 @@ def main() -> None:
     ap.add_argument("--synth-frames", type=int, default=30)
     ap.add_argument("--stage1-iters", type=int, default=CVDConfig.stage1_iters)
     ap.add_argument("--stage2-iters", type=int, default=CVDConfig.stage2_iters)
+    ap.add_argument("--si-scale", type=float, default=CVDConfig.si_scale,
+                    help="scale anchor of the scale-invariant prior (0 = MegaSaM's fully invariant)")
+    ap.add_argument("--grad-beta", type=float, default=CVDConfig.grad_beta,
+                    help="sharpness of the gradient-matching weight (large = unweighted L1)")
+    ap.add_argument("--w-normal", type=float, default=CVDConfig.w_normal,
+                    help="weight of the normal term (MegaSaM: 5, for mono-depth initialisations)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init", choices=["simulated", "wp-pose"], default="simulated",
                     help="initial poses/disparity: GT poses + degraded GT depth, or the real pose stage")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = CVDConfig(stage1_iters=args.stage1_iters, stage2_iters=args.stage2_iters)
+    cfg = CVDConfig(stage1_iters=args.stage1_iters, stage2_iters=args.stage2_iters,
+                    si_scale=args.si_scale, grad_beta=args.grad_beta, w_normal=args.w_normal)
     result = {"init": INIT if args.init == "simulated" else "wp-pose (weight-free frontend)",
               "threads": args.threads,
               "config": {"stage1_iters": cfg.stage1_iters, "stage2_iters": cfg.stage2_iters,
+                         "si_scale": cfg.si_scale, "grad_beta": cfg.grad_beta, "w_normal": cfg.w_normal,
                          "steps": list(cfg.flow.steps)},
               "sequences": {}}
     names = (["hololens-000"] if Path(args.data, "hololens-000").is_dir() else []) + \

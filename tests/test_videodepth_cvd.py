@@ -9,7 +9,8 @@ from scipy import ndimage
 from _videodepth_data import hololens_clip
 from eval.metrics import depth_metrics
 from videodepth.cvd import CVDConfig, _PairTerms, _Priors, align_prior_scale, optimize_depth
-from videodepth.flow import DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid
+from videodepth.flow import (DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid,
+                             geometric_flow)
 from videodepth.metrics import simulate_ba_init, temporal_consistency
 from wildpose.errors import InputError
 
@@ -29,7 +30,7 @@ def test_closed_form_gradients_match_finite_differences():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     n, h, w = 3, 12, 16
-    cfg = CVDConfig()
+    cfg = CVDConfig(w_normal=5.0)  # every prior term
     K = torch.tensor([20.0, 20.0, 8.0, 6.0])
     y0 = torch.randn(n, h, w) * 0.1
     pr = _Priors(y0, torch.rand(n, h, w), K, cfg)
@@ -37,6 +38,9 @@ def test_closed_form_gradients_match_finite_differences():
         setattr(pr, k, getattr(pr, k).double())
     pr.n0 = [t.double() for t in pr.n0]
     y = (y0 + torch.randn(n, h, w) * 0.05).double()
+    pr.refresh(y.float())  # relief weights of the gradient term, fixed between refreshes
+    assert 0.05 < float(torch.cat([b.flatten() for b in pr.beta]).mean()) < 0.95
+    pr.beta = [b.double() for b in pr.beta]
     _, g, _ = pr.grads(y)
     picks = [tuple(int(rng.integers(s)) for s in (n, h, w)) for _ in range(6)]
     _numeric_check(lambda t: pr.grads(t)[0], y, g, picks)
@@ -93,6 +97,30 @@ def test_guided_dis_recovers_large_motion():
     assert correct((guess, c2w, K)) > 0.8
 
 
+def test_guided_dis_flow_matches_generator_ground_truth():
+    # Exact flow of a generated dynamic scene at the optimiser's resolution: DIS guided by
+    # the flow of the true poses and a 15 % noisy disparity is accurate where it passes the
+    # forward-backward check, and that check keeps most visible pixels.
+    from wildpose.synth import SceneConfig, generate
+
+    seq = generate(SceneConfig(height=120, width=160, frames=16, seed=0, dynamic=2))
+    disp = simulate_ba_init(seq.depth, factor=1, noise=0.15, scale_jitter=0.0, seed=0)
+    w2c = np.linalg.inv(seq.c2w)
+    provider = DISFlow()
+    err, valid_frac = [], []
+    for i, j in ((0, 4), (5, 9), (10, 14), (0, 15)):
+        gt, occluded, _ = seq.flow(i, j)
+        fwd = provider(seq.rgb[i], seq.rgb[j], geometric_flow(disp[i], w2c[j] @ seq.c2w[i], seq.intrinsics))
+        bwd = provider(seq.rgb[j], seq.rgb[i], geometric_flow(disp[j], w2c[i] @ seq.c2w[j], seq.intrinsics))
+        ok = fb_valid(fwd, bwd) & ~occluded
+        err.append(np.linalg.norm(fwd - gt, axis=-1)[ok])
+        valid_frac.append(ok.sum() / (~occluded).sum())
+    err = np.concatenate(err)
+    assert min(valid_frac) > 0.75  # 0.81 at step 15, 0.94-0.98 at step 4
+    assert np.median(err) < 0.2  # 0.12 px
+    assert np.mean(err) < 0.5  # 0.32 px
+
+
 @pytest.fixture(scope="module")
 def clip(shared_data):
     frames, gt, c2w, K = hololens_clip(shared_data, start=0, stride=4, n=12)
@@ -112,12 +140,12 @@ def test_cvd_beats_its_initialisation(clip):
     assert res.intrinsics[0] == pytest.approx(K[0] / 2)
     pred, base = _up(res.depth, gt.shape[1:]), _up(1 / init, gt.shape[1:])
     m_cvd, m_init = depth_metrics(pred, gt), depth_metrics(base, gt)
-    assert m_cvd.abs_rel < 0.8 * m_init.abs_rel
-    assert m_cvd.delta1 > m_init.delta1
+    assert m_cvd.abs_rel < 0.7 * m_init.abs_rel  # 0.161 -> 0.101
+    assert m_cvd.delta1 > m_init.delta1 + 0.1  # 0.755 -> 0.918
     valid = gt > 0
     tc_cvd = temporal_consistency(pred, c2w, K, valid)
     tc_init = temporal_consistency(base, c2w, K, valid)
-    assert tc_cvd < 0.8 * tc_init
+    assert tc_cvd < 0.55 * tc_init  # 0.217 -> 0.093
     assert np.all((res.uncertainty >= 0) & (res.uncertainty < 1))
 
 
@@ -148,6 +176,20 @@ def test_dynamic_pixels_are_downweighted(clip):
     ok = gt_half[right] > 0
     ratio = np.median(res.depth[right][ok] / gt_half[right][ok])
     assert ratio == pytest.approx(1.0, abs=0.02)  # the static part keeps metric scale (1.04 unmasked)
+
+
+def test_frame_without_flow_evidence_keeps_its_scale(clip):
+    # Frame 5 is all dynamic, so no pair term reaches it: only the priors act on it. Its
+    # scale must stay the initialisation's (a fully scale-invariant prior left it to Adam's
+    # amplified round-off: one moved by 0.27 in log-scale on hololens stride 10).
+    frames, gt, c2w, K, init = clip
+    static = np.ones_like(init)
+    static[5] = 0.0
+    res = optimize_depth(frames, c2w, K, init, static, CVDConfig(stage2_iters=30))
+    base = 1 / _up(init, res.depth.shape[1:])
+    drift = np.abs(np.median(np.log(res.depth / base), axis=(1, 2)))
+    assert drift[5] < 0.01
+    assert np.median(drift) > 0.02  # the constrained frames do change scale
 
 
 def test_align_prior_scale():

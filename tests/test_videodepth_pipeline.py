@@ -154,3 +154,24 @@ def test_cli_runs_the_depth_stage_alone(done, tmp_path, capsys):
     assert (folder / "mesh.obj").is_file() and (folder / "sparse" / "0" / "cameras.txt").is_file()
     assert main(["--pose-dir", str(tmp_path / "missing"), "--quiet"]) == 2
     assert "pose folder not found" in capsys.readouterr().err
+
+
+def test_depth_stage_never_works_above_the_input_resolution():
+    # A 120x160 input is upscaled to 384x512 for the pose stage; the depth stage brings the
+    # frames back to the input's size, with the input's intrinsics.
+    rng = np.random.default_rng(0)
+    K = np.array([150.0, 150.0, 79.5, 59.5])
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160, 3)), (0, 0), 2.0)
+    frame = np.clip((texture - 128) * 3 + 128, 0, 255).astype(np.uint8)
+    pre = Preprocessor(Calibration(K), (120, 160))
+    assert pre.working_size == (384, 512)
+    frames, Kd = vp.depth_stage_frames(pre(frame)[None], pre.intrinsics, pre)
+    assert frames.shape == (1, 120, 160, 3)
+    np.testing.assert_allclose(Kd, K, atol=1e-9)
+    assert np.abs(frames[0].astype(float) - frame).mean() < 2.0
+    # A downscaled input keeps the working frames as they are.
+    big = Preprocessor(Calibration(K * 4 + [1.5, 1.5, 1.5, 1.5]), (480, 640))
+    same, Ks = vp.depth_stage_frames(np.zeros((2, *big.working_size, 3), np.uint8),
+                                     big.intrinsics, big)
+    assert same.shape == (2, *big.working_size, 3)
+    np.testing.assert_allclose(Ks, big.intrinsics)

@@ -66,9 +66,23 @@ class CVDConfig:
             iterations at 5e-3 on disparity; fewer here, for speed, with a higher rate on
             log disparity and a cosine decay; BENCHMARKS.md has the accuracy at this setting).
         lr_final: final learning rate as a fraction of the initial one (cosine decay).
-        target_refresh: the pair targets (frame j's disparity at the flow target) are
-            re-sampled every this many iterations.
+        target_refresh: the pair targets (frame j's disparity at the flow target) and the
+            gradient-matching weights are re-computed every this many iterations.
         w_ratio, w_flow, w_si, w_grad, w_normal: loss weights (MegaSaM: 1, 0.2, 1, 2, 5).
+            w_normal is 0 here by default: the normal term holds the initialisation's
+            surface orientation, right for a mono-depth network's sharp maps (MegaSaM) but
+            not for BA disparity upsampled from 1/8 resolution, whose relief at this scale
+            is interpolation and noise (at fx = 250 px a log-depth slope of 2 % per pixel
+            is a tilt of about 80 degrees); with it at 5 the BA-initialised benchmarks lose
+            most of their gain (BENCHMARKS.md). :mod:`videodepth.pipeline` sets 5 when the
+            initialisation is a depth prior.
+        si_scale: kappa of the scale-invariant prior ``var(g) + kappa * mean(g)^2`` per frame
+            (``g`` = log disparity minus its reference). MegaSaM's kappa = 0 leaves a frame's
+            scale free, so a frame that no flow constrains drifts at Adam's step size on
+            round-off gradients; a small kappa keeps such frames at the reference's scale
+            while frames with pair evidence still move (Eigen et al.'s lambda = 1 - kappa).
+        grad_beta: sharpness of the gradient-matching weight ``1 - exp(-grad_beta * d)``, d
+            the change of local log-disparity relief since the initialisation (MegaSaM: 5).
         u_log_weight: c in ``r * u + c * log(1 / u)`` (0.25).
         u_init_max: initial u = clip(min(static_prob, u_init_max), 1e-3, 1) (MegaSaM clips
             the motion probability to <= 0.5).
@@ -97,8 +111,10 @@ class CVDConfig:
     w_ratio: float = 1.0
     w_flow: float = 0.2
     w_si: float = 1.0
+    si_scale: float = 0.15
     w_grad: float = 2.0
-    w_normal: float = 5.0
+    w_normal: float = 0.0
+    grad_beta: float = 5.0
     u_log_weight: float = 0.25
     u_init_max: float = 0.5
     guided_flow: bool = True
@@ -119,6 +135,8 @@ class CVDConfig:
         if self.window < 2 or not 0 <= self.overlap < self.window:
             raise InputError(f"CVD window must be >= 2 and 0 <= overlap < window, got "
                              f"window={self.window}, overlap={self.overlap}")
+        if not 0 <= self.si_scale <= 1:
+            raise InputError(f"si_scale must be in [0, 1], got {self.si_scale}")
         if not 0 < self.u_init_max <= 1:
             raise InputError(f"u_init_max must be in (0, 1], got {self.u_init_max}")
 
@@ -355,8 +373,11 @@ class _Priors:
 
     All three have closed-form gradients (no autograd, no per-iteration graph):
     - si: per-frame variance of ``g = y - y0`` (invariant to a per-frame scale);
-    - grad: ``mean |g_k(p + e) - g_k(p)|`` along u and v of the subsampled ``g_k = g[::k, ::k]``
-      for k in (1, 2, 4, 8), averaged;
+    - grad: ``mean beta_k(p) |g_k(p + e) - g_k(p)|`` along u and v of the subsampled
+      ``g_k = g[::k, ::k]`` for k in (1, 2, 4, 8), averaged; as in MegaSaM the weight
+      ``beta_k = 1 - exp(-grad_beta * | |grad y_k| - |grad y0_k| |)`` (``|grad| = |d_u| + |d_v|``)
+      is held fixed between :meth:`refresh` calls, so the term only acts where the
+      optimisation changed the local relief, not against every small smooth correction;
     - normal: ``alpha * (1 - n . n0)``. For a pinhole camera the normal of the surface
       ``D(u, v) r(u, v)`` is parallel to ``(fx y_u, fy y_v, 1 - (u - cx) y_u - (v - cy) y_v)``
       with ``y = -log D`` (forward differences), so it needs only two finite differences;
@@ -374,12 +395,23 @@ class _Priors:
         self.av = (torch.arange(h, dtype=torch.float32, device=dev) - cy)[None, :, None]
         self.y0 = y0
         self.n0 = self._normals(y0)[0]
+        self.relief0 = [self._relief(y0[:, ::k, ::k]) for k in self.SCALES]
+        self.beta = [torch.ones_like(r) for r in self.relief0]
         edges = _forward_diff(gray, 2).abs() + _forward_diff(gray, 1).abs()
         alpha = torch.exp(-edges / cfg.edge_sigma)
         alpha[:, -1, :] = 0  # no forward difference on the last row / column
         alpha[:, :, -1] = 0
         self.alpha = alpha
         self.cfg = cfg
+
+    @staticmethod
+    def _relief(y: Tensor) -> Tensor:
+        return _forward_diff(y, 2).abs_().add_(_forward_diff(y, 1).abs_())
+
+    def refresh(self, y: Tensor) -> None:
+        """Re-weights the gradient-matching term from the current log disparity ``y``."""
+        self.beta = [torch.exp(-self.cfg.grad_beta * (self._relief(y[:, ::k, ::k]) - r0).abs_())
+                     .neg_().add_(1) for k, r0 in zip(self.SCALES, self.relief0)]
 
     def _normals(self, y: Tensor) -> tuple[list[Tensor], Tensor]:
         # Components of the unit normals (3 x [n, h, w]) and 1 / |m|.
@@ -394,33 +426,36 @@ class _Priors:
         cfg = self.cfg
         count = float(y.numel())
         g = y - self.y0
-        # Scale invariant: mean over frames of var(g).
-        grad = g - g.mean((1, 2), keepdim=True)
-        si = float(grad.pow(2).mean())
+        # Scale invariant with a weak scale anchor: mean over frames of
+        # var(g) + si_scale * mean(g)^2, i.e. mean(g^2) - (1 - si_scale) mean(g)^2.
+        mean = g.mean((1, 2), keepdim=True)
+        grad = g - (1 - cfg.si_scale) * mean
+        si = float((g - mean).pow(2).mean() + cfg.si_scale * mean.pow(2).mean())
         grad.mul_(2 * cfg.w_si / count)
         # Multi-scale gradient matching on the subgrids g[::k, ::k] (cost ~ 1/k^2).
         gm = 0.0
-        for k in self.SCALES:
+        for k, beta in zip(self.SCALES, self.beta):
             gk = g[:, ::k, ::k]
             acc = grad if k == 1 else torch.zeros_like(gk)
             scale = cfg.w_grad / (len(self.SCALES) * gk.numel())
             for dim in (1, 2):
                 dk = _forward_diff(gk, dim)
-                gm += float(dk.abs().sum()) / gk.numel()
-                _forward_diff_adjoint(dk.sign_().mul_(scale), dim, acc)
+                gm += float((beta * dk.abs()).sum()) / gk.numel()
+                _forward_diff_adjoint(dk.sign_().mul_(beta).mul_(scale), dim, acc)
             if k > 1:
                 grad[:, ::k, ::k] += acc
         gm /= len(self.SCALES)
-        # Normals: d(1 - n.n0)/dm = -(n0 - (n.n0) n) / |m|.
-        nrm, inv = self._normals(y)
-        cos = nrm[0] * self.n0[0] + nrm[1] * self.n0[1] + nrm[2] * self.n0[2]
-        normal = float((self.alpha * (1 - cos)).sum()) / count
-        a = inv.mul_(self.alpha).mul_(-cfg.w_normal / count)
-        dm = [(n0 - cos * nk).mul_(a) for n0, nk in zip(self.n0, nrm)]
-        g_yu = dm[0].mul_(self.fx).sub_(self.au * dm[2])
-        g_yv = dm[1].mul_(self.fy).sub_(self.av * dm[2])
-        _forward_diff_adjoint(g_yu, 2, grad)
-        _forward_diff_adjoint(g_yv, 1, grad)
+        normal = 0.0
+        if cfg.w_normal > 0:  # d(1 - n.n0)/dm = -(n0 - (n.n0) n) / |m|
+            nrm, inv = self._normals(y)
+            cos = nrm[0] * self.n0[0] + nrm[1] * self.n0[1] + nrm[2] * self.n0[2]
+            normal = float((self.alpha * (1 - cos)).sum()) / count
+            a = inv.mul_(self.alpha).mul_(-cfg.w_normal / count)
+            dm = [(n0 - cos * nk).mul_(a) for n0, nk in zip(self.n0, nrm)]
+            g_yu = dm[0].mul_(self.fx).sub_(self.au * dm[2])
+            g_yv = dm[1].mul_(self.fy).sub_(self.av * dm[2])
+            _forward_diff_adjoint(g_yu, 2, grad)
+            _forward_diff_adjoint(g_yv, 1, grad)
         loss = cfg.w_si * si + cfg.w_grad * gm + cfg.w_normal * normal
         return loss, grad, {"si": si, "grad": gm, "normal": normal}
 
@@ -442,7 +477,9 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
 
     # Stage 1, on the pixel subgrid [::st, ::st] (its intrinsics are K / st):
     # y = log(exp(a) * base + b * med), per-frame log-scale a and shift b (in units of the
-    # frame's median disparity), u fixed at u0.
+    # frame's median disparity), u fixed at u0. The gradient-matching term stays unweighted
+    # (beta = 1) here: it is what stops a and b from trading scale for shift to flatten the
+    # disparity, which lowers the pair residuals of small baselines without making depth right.
     st = cfg.stage1_stride
     pairs = _PairTerms(step_flows, c2w, K, static, y_start, st, cfg)
     stats["stage1_elements"] = len(pairs)
@@ -460,9 +497,9 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
 
     for it in range(cfg.stage1_iters):
         _cosine_lr(opt, cfg.stage1_lr, cfg.lr_final, it, cfg.stage1_iters)
+        y = affine(base)
         if it % cfg.target_refresh == 0:
             pairs.refresh(affine(base_full))
-        y = affine(base)
         g_pair, _, _ = pairs.grads(y, u1, cfg)
         _, g_prior, _ = priors.grads(y)
         g_y = (g_pair + g_prior) * torch.exp(-y)  # chain rule through y = log(disparity)
@@ -473,8 +510,9 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
     y_init = affine(base_full)
     del pairs
 
-    # Stage 2: per-pixel log disparity and u.
-    priors = _Priors(y0, gray, K, cfg)
+    # Stage 2: per-pixel log disparity and u; the priors' reference is the stage-1-aligned
+    # initialisation (as in MegaSaM), so the scale anchor keeps stage 1's per-frame scales.
+    priors = _Priors(y_init, gray, K, cfg)
     pairs = _PairTerms(step_flows, c2w, K, static, y_init, 1, cfg)
     stats["stage2_elements"] = len(pairs)
     y, u = y_init.clone(), u0.clone()
@@ -484,6 +522,7 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
         _cosine_lr(opt, cfg.stage2_lr, cfg.lr_final, it, cfg.stage2_iters)
         if it % cfg.target_refresh == 0:
             pairs.refresh(y)
+            priors.refresh(y)
         g_pair, g_u, terms = pairs.grads(y, u, cfg)
         _, g_prior, pterms = priors.grads(y)
         terms.update(pterms)

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from wildpose.errors import InputError
+from wildpose.frontend.classical import dis_flow
 
 __all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "geometric_flow",
            "compute_step_flows"]
@@ -32,12 +33,15 @@ class FlowProvider(Protocol):
 
 
 class DISFlow:
-    """OpenCV DIS optical flow (weight free, CPU).
+    """OpenCV DIS optical flow (weight free, CPU) as a :class:`FlowProvider`.
 
-    With an initial flow f0, frame j is first warped by f0 (``j'(p) = j(p + f0(p))``), DIS
-    finds the residual r from i to j', and the flow is ``r(p) + f0(p + r(p))``: large camera
-    motions that DIS alone misses become small residuals (OpenCV 5 dropped DIS's own
-    initial-flow option).
+    With an initial flow f0, DIS (:func:`wildpose.frontend.classical.dis_flow`) finds the
+    residual r from frame i to frame j warped by f0 (``j'(p) = j(p + f0(p))``), and the flow
+    is ``r(p) + f0(p + r(p))``: large camera motions that DIS alone misses become small
+    residuals. This is deliberate rather than passing f0 to DIS as its initial flow:
+    measured against the generator's exact flow and end to end (BENCHMARKS.md), the
+    residual form gave the lower endpoint errors in most pairs, and a guide that is wrong in
+    one region disturbed the flow around that region less.
 
     Args:
         preset: ``"ultrafast"``, ``"fast"`` or ``"medium"`` (default; the best quality of the three).
@@ -57,11 +61,11 @@ class DISFlow:
         gi = cv2.cvtColor(img_i, cv2.COLOR_RGB2GRAY)
         gj = cv2.cvtColor(img_j, cv2.COLOR_RGB2GRAY)
         if init is None:
-            return self._dis.calc(gi, gj, None).astype(np.float32)
+            return dis_flow(self._dis, gi, gj, None).astype(np.float32, copy=False)
+        init = init.astype(np.float32, copy=False)
         grid = _pixel_grid(*gi.shape)
-        warped = _sample_bilinear(gj, grid + init)
-        res = self._dis.calc(gi, warped, None)
-        return (res + _sample_bilinear(init.astype(np.float32), grid + res)).astype(np.float32)
+        res = dis_flow(self._dis, gi, _sample_bilinear(gj, grid + init), None)
+        return (res + _sample_bilinear(init, grid + res)).astype(np.float32, copy=False)
 
 
 @dataclass

@@ -10,6 +10,9 @@ All new files are first written into a temporary folder inside the pose folder a
 into place only when everything succeeded: a failure (bad input, full disk) leaves the pose
 folder as it was, and existing depth outputs are refused unless ``overwrite``.
 
+Resolution: the frames of the working resolution, or of the input's when the pose stage
+upscaled a small input (:func:`depth_stage_frames`); the optimiser works at half of that.
+
 Initial disparity: a depth prior from files when given (its scale aligned to the poses by
 the median ratio against the BA disparities of the keyframes, static pixels only: the poses
 define the scale), else the BA disparity of each frame's nearest keyframe, splatted into the
@@ -25,7 +28,7 @@ import sys
 import tempfile
 import time
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -40,7 +43,8 @@ from .export import (write_colmap_text, write_depth_npz, write_depth_png, write_
 from wildpose.io.atomic import atomic_path, atomic_write_text
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
 
-__all__ = ["DepthStageConfig", "run_depth", "propagate_keyframe_disparity", "DEPTH_OUTPUTS"]
+__all__ = ["DepthStageConfig", "run_depth", "propagate_keyframe_disparity", "depth_stage_frames",
+           "DEPTH_OUTPUTS"]
 
 # Everything the depth stage adds to a pose folder (files and folders).
 DEPTH_OUTPUTS = ("depth.npz", "depth", "points.ply", "mesh.ply", "mesh.obj", "mesh.glb",
@@ -63,6 +67,9 @@ class DepthStageConfig:
         preview: write ``preview.mp4``.
         static_threshold: a pixel is static where the pose stage's static probability
             (upsampled) exceeds this.
+        prior_w_normal: the optimiser's normal weight when the initialisation is a depth
+            prior (MegaSaM's 5 for mono-depth maps); the BA initialisation uses
+            ``cvd.w_normal`` (see :class:`~videodepth.cvd.CVDConfig`).
     """
 
     cvd: CVDConfig = field(default_factory=CVDConfig)
@@ -72,6 +79,7 @@ class DepthStageConfig:
     exports: tuple[str, ...] = ("colmap", "nerfstudio")
     preview: bool = True
     static_threshold: float = 0.5
+    prior_w_normal: float = 5.0
 
     def __post_init__(self) -> None:
         bad = [e for e in self.exports if e not in _EXPORTS]
@@ -193,6 +201,29 @@ def _read_frames(pose, run_info: dict, frames, pre) -> np.ndarray:
     return np.stack([pre(f) for f in frames])
 
 
+def depth_stage_frames(rgb: np.ndarray, intrinsics, pre) -> tuple[np.ndarray, np.ndarray]:
+    """Frames and intrinsics for the depth stage: the working frames, brought back to the
+    input's pixel density when the pose stage enlarged the input.
+
+    The pose stage resizes every input to about 384 x 512 pixels, upscaling small videos;
+    upscaled pixels carry no information the input lacks but multiply the optimiser's cost,
+    so the depth stage never works above the input's resolution.
+
+    Args:
+        rgb: ``[N, h, w, 3]`` uint8 working frames; intrinsics: ``[4]`` of them.
+        pre: the pose stage's ``Preprocessor`` (its ``scale`` is working / input).
+    Returns:
+        frames ``[N, h', w', 3]`` uint8 and their intrinsics ``[4]`` (``h' <= h``, ``w' <= w``).
+    """
+    shrink = min(1.0, 1.0 / max(pre.scale.x, pre.scale.y))
+    h, w = rgb.shape[1:3]
+    size = (max(2, round(h * shrink)), max(2, round(w * shrink)))
+    if size == (h, w):
+        return rgb, np.asarray(intrinsics, np.float64)
+    frames = np.stack([cv2.resize(f, size[::-1], interpolation=cv2.INTER_AREA) for f in rgb])
+    return frames, scale_intrinsics(intrinsics, (h, w), size)
+
+
 def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray) -> tuple[np.ndarray, float]:
     """Depth prior files -> disparity [N, h, w] in the poses' scale, and the scale used."""
     import torch
@@ -290,11 +321,13 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     total = cfg.cvd.stage1_iters + cfg.cvd.stage2_iters
     with _bar(progress, total * len(_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
               "consistent depth") as bar:
-        res = optimize_depth(rgb, pose.c2w, pose.intrinsics, init, pose.static_prob, cfg.cvd,
+        rgb_d, K_d = depth_stage_frames(rgb, pose.intrinsics, pre)
+        cvd_cfg = cfg.cvd if depth_prior is None else replace(cfg.cvd, w_normal=cfg.prior_w_normal)
+        res = optimize_depth(rgb_d, pose.c2w, K_d, init, pose.static_prob, cvd_cfg,
                              progress=bar.update)
     depth, unc, Kd = res.depth, res.uncertainty, res.intrinsics
     hd, wd = depth.shape[1:]
-    small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in rgb])
+    small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in rgb_d])
     static = np.stack([cv2.resize(p, (wd, hd), interpolation=cv2.INTER_LINEAR)
                        for p in pose.static_prob]) > cfg.static_threshold
     names = [f"{int(f):06d}" for f in pose.frame_indices]
