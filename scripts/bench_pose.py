@@ -1,6 +1,6 @@
 """Pose-stage accuracy and speed through the wp-pose code path.
 
-    python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic]
+    python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic] [--rgbd]
 
 Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
 kitti-06-first51 (driving); generator sequences with exact ground truth for the dynamic
@@ -35,7 +35,7 @@ def run_cli(args: list[str]) -> float:
     return time.perf_counter() - t
 
 
-def hololens(tmp: Path) -> dict:
+def hololens(tmp: Path, rgbd: bool) -> dict:
     root = SHARED / "hololens-000"
     out = tmp / "hololens"
     elapsed = run_cli([str(root / "rgb"), "--intrinsics", str(root / "K.txt"), "--out", str(out)])
@@ -43,9 +43,17 @@ def hololens(tmp: Path) -> dict:
     gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
     info = json.loads((out / "run.json").read_text())
     kf = np.load(out / "poses.npz")["keyframe_indices"]
-    return {"hololens_ate_m": ate(est, gt).rmse, "hololens_kf_ate_m": ate(est[kf], gt[kf]).rmse,
-            "hololens_fps": len(gt) / elapsed, "hololens_s": elapsed,
-            "hololens_keyframes": int(len(kf)), "hololens_loop_closures": info["counts"]["loop_closures"]}
+    res = {"hololens_ate_m": ate(est, gt).rmse, "hololens_kf_ate_m": ate(est[kf], gt[kf]).rmse,
+           "hololens_fps": len(gt) / elapsed, "hololens_s": elapsed,
+           "hololens_keyframes": int(len(kf)), "hololens_loop_closures": info["counts"]["loop_closures"]}
+    if rgbd:
+        # RGB-D mode: the sensor depth as the depth prior (not the monocular target).
+        out = tmp / "hololens_rgbd"
+        run_cli([str(root / "rgb"), "--intrinsics", str(root / "K.txt"), "--out", str(out),
+                 "--depth-prior", str(root / "depth")])
+        _, est = read_tum(out / "trajectory.tum")
+        res["hololens_rgbd_ate_m"] = ate(est, gt).rmse
+    return res
 
 
 def kitti(tmp: Path) -> dict:
@@ -87,13 +95,15 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--skip-synthetic", action="store_true")
+    ap.add_argument("--rgbd", action="store_true",
+                    help="also run hololens with its sensor depth as the depth prior")
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 5])
     args = ap.parse_args()
     out: dict = {}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         if not args.skip_real and SHARED.is_dir():
-            out.update(hololens(tmp))
+            out.update(hololens(tmp, args.rgbd))
             out.update(kitti(tmp))
         if not args.skip_synthetic:
             ratios, ious, penalties = [], [], []

@@ -79,6 +79,11 @@ class MotionMasker(ABC):
         """The mask for the current edges, given the operator's latest update and the rigid
         coordinates [E, h, w, 2] of the current poses and disparities."""
 
+    def ba_weight(self, masks: Tensor) -> Tensor:
+        """The factor [E, h, w] that multiplies the BA confidence, from the masks [E, h, w]
+        (by default the masks themselves, as in the paper)."""
+        return masks
+
 
 class DepthPrior(ABC):
     """Metric depth for a frame: initialises new keyframes' disparity and enters BA as the

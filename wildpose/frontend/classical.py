@@ -196,9 +196,12 @@ class ResidualMotionMasker(MotionMasker):
         trusted = (conf > self.cfg.min_confidence) & valid
         sigma = _masked_median(res, trusted) * 1.4826
         tau = (self.cfg.k_sigma * sigma).clamp(min=self.cfg.min_threshold)
-        m = 1.0 / (1.0 + (res / tau[:, None, None]) ** self.cfg.sharpness)
-        # Dilate the moving regions by one cell: object borders mix both motions.
-        return -F.max_pool2d(-m[:, None], 3, stride=1, padding=1)[:, 0]
+        return 1.0 / (1.0 + (res / tau[:, None, None]) ** self.cfg.sharpness)
+
+    def ba_weight(self, masks: Tensor) -> Tensor:
+        # BA also drops one cell around moving regions: object borders mix both motions.
+        # The masks themselves (the per-frame output) keep the objects' extent.
+        return -F.max_pool2d(-masks[:, None], 3, stride=1, padding=1)[:, 0]
 
 
 def _masked_median(x: Tensor, mask: Tensor) -> Tensor:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..ba import BAConfig
+from .two_view import TwoViewConfig
 
 
 @dataclass
@@ -54,6 +55,9 @@ class TrackerConfig:
     """Final global BA: two rounds (edges rebuilt in between), prior off."""
     filler_iters: int = 4
     beta: float = 0.3
+    two_view: TwoViewConfig | None = field(default_factory=TwoViewConfig)
+    """Place each new keyframe by corners tracked from the newest one (None: constant
+    velocity only)."""
     use_masks: bool = True
     """Multiply BA weights by the per-edge motion masks (off: the ablation baseline)."""
     frontend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=1, lm=1e-4, ep=0.1))

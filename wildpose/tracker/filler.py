@@ -130,7 +130,7 @@ def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
                  else torch.ones_like(upd.weight[..., 0]))
         eta = torch.ones_like(disps)
         poses, _ = bundle_adjust(poses, disps, store.intrinsics, upd.target,
-                                 upd.weight * masks[..., None], eta, ii, jj, t0=nu,
+                                 upd.weight * tracker.masker.ba_weight(masks)[..., None], eta, ii, jj, t0=nu,
                                  motion_only=True, config=cfg.backend_ba)
     probs = splat_dynamic(masks, upd.target, tracker.h, tracker.w, jj - nu, nbatch)
     mats = se3_to_matrix(se3_inv(poses[nu:])).double().numpy()

@@ -14,18 +14,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from ..ba import BAConfig, bundle_adjust
 from ..frontend.base import DepthPrior, MotionMasker, UpdateOperator
-from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul
-from ..geometry.projective import projective_transform
+from ..geometry.lie import se3_exp, se3_from_matrix, se3_inv, se3_log, se3_mul
+from ..geometry.projective import projective_transform, warp_disparity
 from .config import TrackerConfig
 from .edges import frame_distance, proximity_edges
 from .filler import fill_trajectory
 from .graph import FrameGraph
 from .keyframes import KeyframeStore
 from .motion_filter import MotionFilter
+from .two_view import KeyframeLocator
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +102,8 @@ class Tracker:
         self.graph = FrameGraph()
         self.operator, self.masker, self.depth_prior = operator, masker, depth_prior
         self.filter = MotionFilter(self.cfg.motion_thresh)
+        self.locator = KeyframeLocator(intrinsics, self.cfg.two_view) if self.cfg.two_view else None
+        self._newest_view = None  # the newest keyframe's corners (a TwoView)
         self.initialized = False
         self.frames: list[tuple[int, float]] = []
         self.pair_state: dict[tuple[int, int], tuple[dict, dict]] = {}
@@ -165,19 +169,46 @@ class Tracker:
         n = len(self.store)
         if prior is not None and (prior > 0).any():
             disp = torch.where(prior > 0, prior, prior[prior > 0].median())
-        elif n:
-            disp = torch.full((self.h, self.w), float(self.store.disps[-3:].median()))
         else:
             disp = None
-        pose = self.store.poses[-1] if n else None
-        if n >= 2 and self.initialized:
-            # Constant velocity, scaled by the frame gaps.
-            f = self.store.frame_index
-            step = se3_log(se3_mul(self.store.poses[-1], se3_inv(self.store.poses[-2])))
-            ratio = (frame_index - f[-1]) / max(f[-1] - f[-2], 1)
-            pose = se3_mul(se3_exp(step * ratio), self.store.poses[-1])
+        view = self.locator.describe(image) if self.locator is not None else None
+        pose = self._initial_pose(frame_index, view) if n else None
+        self._newest_view = view
+        if n and disp is None:
+            disp = self._predicted_disparity(pose)
         self.store.append(frame_index, timestamp, feats, pose=pose, disp=disp, prior=prior)
         self.counts["keyframes_added"] += 1
+
+    def _predicted_disparity(self, pose: Tensor) -> Tensor:
+        """A new keyframe's starting disparity: the newest keyframe's disparity seen from
+        the new pose, holes closed from their neighbours and, beyond, the median. A constant
+        start would make the new keyframe's own edges induce flows far off wherever the scene
+        is not at the median depth, and DIS would start there."""
+        disp = warp_disparity(self.store.poses[-1], self.store.disps[-1], pose, self.K8)
+        if not bool((disp > 0).any()):
+            return torch.full((self.h, self.w), float(self.store.disps[-3:].median()))
+        for _ in range(2):
+            grown = F.max_pool2d(disp[None, None], 3, 1, 1)[0, 0]
+            disp = torch.where(disp > 0, disp, grown)
+        return torch.where(disp > 0, disp, disp[disp > 0].median())
+
+    def _initial_pose(self, frame_index: int, view) -> Tensor:
+        """Starting pose of a new keyframe: placed by tracked corners against the newest
+        keyframe when they determine it, else by constant velocity."""
+        store = self.store
+        if self.initialized and view is not None and self._newest_view is not None:
+            rel = self.locator.locate(self._newest_view, store.disps[-1].numpy(), view)
+            if rel is not None:
+                M = torch.eye(4, dtype=torch.float64)
+                M[:3, :3] = torch.from_numpy(rel[0])
+                M[:3, 3] = torch.from_numpy(rel[1])
+                return se3_mul(se3_from_matrix(M).to(store.poses.dtype), store.poses[-1])
+        if len(store) < 2:
+            return store.poses[-1]
+        f = store.frame_index
+        ratio = (frame_index - f[-1]) / max(f[-1] - f[-2], 1)
+        step = se3_log(se3_mul(store.poses[-1], se3_inv(store.poses[-2]))) * ratio
+        return se3_mul(se3_exp(step), store.poses[-1])
 
     def _initialize(self):
         n = len(self.store)
@@ -207,6 +238,8 @@ class Tracker:
         t0 = max(1, t - cfg.window)
         self._rounds(cfg.iters_new, t0=t0)
         if t >= 3:
+            # With the new keyframe in place, the previous one may go if it adds nothing to
+            # the one before it.
             d = frame_distance(self.store.poses, self.store.disps, self.K8,
                                torch.tensor([t - 2]), torch.tensor([t - 1]), cfg.beta)
             if float(d) < cfg.keyframe_thresh:
@@ -275,8 +308,9 @@ class Tracker:
             eta = torch.where(cnt[:, None, None] > 0, eta / cnt.clamp(min=1)[:, None, None],
                               torch.ones_like(eta))
             prior = store.prior[frames] if use_prior and bool((store.prior[frames] > 0).any()) else None
+            weight = upd.weight * self.masker.ba_weight(masks)[..., None]
             poses, disps = bundle_adjust(store.poses[frames], store.disps[frames], self.K8,
-                                         upd.target, upd.weight * masks[..., None], eta, li, lj,
+                                         upd.target, weight, eta, li, lj,
                                          t0=int((frames < t0).sum()), prior=prior,
                                          motion_only=motion_only, config=ba)
             store.poses = store.poses.index_copy(0, frames, poses)
