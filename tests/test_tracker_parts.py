@@ -1,5 +1,4 @@
-"""Tracker parts with exact answers: the disparity forward warp and the sparse placement of
-a new keyframe."""
+"""The sparse placement of a new keyframe, against exact synthetic geometry."""
 
 import numpy as np
 import pytest
@@ -7,23 +6,8 @@ import torch
 import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
-from wildpose.geometry.lie import se3_exp, se3_identity
-from wildpose.geometry.projective import warp_disparity
 from wildpose.synth import SceneConfig, generate
 from wildpose.tracker.two_view import KeyframeLocator
-
-
-def test_warp_disparity_of_a_plane_is_exact():
-    K = torch.tensor([40.0, 40.0, 31.5, 23.5])
-    disp = torch.full((48, 64), 0.5)  # a wall 2 m ahead
-    for dz, expected in [(-0.5, 1 / 1.5), (0.5, 1 / 2.5)]:  # w2c z-shift -0.5: 0.5 m closer
-        out = warp_disparity(se3_identity(), disp, se3_exp(torch.tensor([0, 0, dz, 0, 0, 0.0])), K)
-        assert (out > 0).float().mean() > 0.5
-        assert torch.allclose(out[out > 0], torch.tensor(expected), atol=1e-5)
-    # A sideways turn: points leave on one side, and nothing lands on the other.
-    out = warp_disparity(se3_identity(), disp, se3_exp(torch.tensor([0, 0, 0, 0, 0.3, 0.0])), K)
-    covered = (out > 0).float().mean(0)
-    assert covered[:5].max() == 0 or covered[-5:].max() == 0
 
 
 def _gt_disparity(seq, k):

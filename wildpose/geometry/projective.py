@@ -20,7 +20,7 @@ from torch import Tensor
 from .lie import quat_to_matrix, se3_adjoint, se3_inv, se3_mul
 
 __all__ = ["pixel_grid", "backproject", "project", "Projection", "projective_transform",
-           "induced_flow", "warp_disparity"]
+           "induced_flow"]
 
 
 def pixel_grid(h: int, w: int, dtype=torch.float32, device=None) -> Tensor:
@@ -133,24 +133,3 @@ def induced_flow(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
     proj = projective_transform(poses, disps, intrinsics, ii, jj)
     h, w = disps.shape[-2:]
     return proj.coords - pixel_grid(h, w, disps.dtype, disps.device), proj.valid
-
-
-def warp_disparity(pose_src: Tensor, disp_src: Tensor, pose_dst: Tensor, intrinsics: Tensor) -> Tensor:
-    """Disparity map [h, w] seen from ``pose_dst`` by forward-splatting ``disp_src`` [h, w]
-    (taken at ``pose_src``; poses [7] world-to-camera). Each source pixel lands on its
-    nearest target pixel with its disparity in the target camera; where several land, the
-    nearest surface (largest disparity) wins. Pixels nothing lands on are 0."""
-    h, w = disp_src.shape
-    poses = torch.stack([pose_src, pose_dst])
-    zero, one = torch.zeros(1, dtype=torch.long), torch.ones(1, dtype=torch.long)
-    G = se3_mul(pose_dst[None], se3_inv(pose_src[None]))
-    X = backproject(disp_src[None], intrinsics)
-    z = (X[..., :3] @ quat_to_matrix(G[:, 3:7]).transpose(1, 2)[:, None])[..., 2] + G[:, None, None, 2] * X[..., 3]
-    proj = projective_transform(poses, disp_src[None].expand(2, h, w), intrinsics, zero, one)
-    u = proj.coords[0, ..., 0].round().long()
-    v = proj.coords[0, ..., 1].round().long()
-    # z is the target depth divided by the source depth: target disparity = d / z.
-    d = disp_src / z[0].clamp(min=1e-6)
-    ok = proj.valid[0] & (u >= 0) & (u < w) & (v >= 0) & (v < h) & (disp_src > 0)
-    out = torch.zeros(h * w, dtype=disp_src.dtype)
-    return out.scatter_reduce(0, (v * w + u)[ok], d[ok], "amax").reshape(h, w)

@@ -14,13 +14,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from ..ba import BAConfig, bundle_adjust
 from ..frontend.base import DepthPrior, MotionMasker, UpdateOperator
 from ..geometry.lie import se3_exp, se3_from_matrix, se3_inv, se3_log, se3_mul
-from ..geometry.projective import projective_transform, warp_disparity
+from ..geometry.projective import projective_transform
 from .config import TrackerConfig
 from .edges import frame_distance, proximity_edges
 from .filler import fill_trajectory
@@ -169,28 +168,15 @@ class Tracker:
         n = len(self.store)
         if prior is not None and (prior > 0).any():
             disp = torch.where(prior > 0, prior, prior[prior > 0].median())
+        elif n:
+            disp = torch.full((self.h, self.w), float(self.store.disps[-3:].median()))
         else:
             disp = None
         view = self.locator.describe(image) if self.locator is not None else None
         pose = self._initial_pose(frame_index, view) if n else None
         self._newest_view = view
-        if n and disp is None:
-            disp = self._predicted_disparity(pose)
         self.store.append(frame_index, timestamp, feats, pose=pose, disp=disp, prior=prior)
         self.counts["keyframes_added"] += 1
-
-    def _predicted_disparity(self, pose: Tensor) -> Tensor:
-        """A new keyframe's starting disparity: the newest keyframe's disparity seen from
-        the new pose, holes closed from their neighbours and, beyond, the median. A constant
-        start would make the new keyframe's own edges induce flows far off wherever the scene
-        is not at the median depth, and DIS would start there."""
-        disp = warp_disparity(self.store.poses[-1], self.store.disps[-1], pose, self.K8)
-        if not bool((disp > 0).any()):
-            return torch.full((self.h, self.w), float(self.store.disps[-3:].median()))
-        for _ in range(2):
-            grown = F.max_pool2d(disp[None, None], 3, 1, 1)[0, 0]
-            disp = torch.where(disp > 0, disp, grown)
-        return torch.where(disp > 0, disp, disp[disp > 0].median())
 
     def _initial_pose(self, frame_index: int, view) -> Tensor:
         """Starting pose of a new keyframe: placed by tracked corners against the newest
