@@ -16,6 +16,10 @@ Initialisation (``"init"`` in the JSON), chosen by ``--init``:
 - ``wp-pose``: the real pose stage on the same frames gives the poses, the BA disparity
   (propagated to every frame, as ``wp-depth`` does) and the static probability; the ground
   truth is scaled into the reconstruction by the Sim(3) trajectory alignment.
+  ``--inputs-cache DIR`` stores these inputs as ``DIR/<sequence>-<frames>f.npz`` and reuses them on
+  later runs, so that experiments on the depth stage skip the pose stage (minutes); a
+  cached file is the output of the pose stage *at the time it was written*, so delete it
+  after changing the pose stage. Reported numbers come from runs without the cache.
 
 Metrics: Abs.Rel, delta < 1.25, log-RMSE against ground truth with one median-based
 scale-and-shift per sequence (eval.metrics, MegaSaM protocol), at the ground truth's
@@ -77,10 +81,26 @@ def make_inputs(name: str, args) -> dict:
         rgb, gt, dynamic, c2w, K = seq.rgb, seq.depth, seq.dynamic_mask, seq.c2w, seq.intrinsics
     K = np.asarray(K, np.float64)
     if args.init == "wp-pose":
-        return _wp_pose_inputs(rgb, gt, dynamic, c2w, K)
+        return _cached(args.inputs_cache, f"{name}-{len(rgb)}f",
+                       lambda: _wp_pose_inputs(rgb, gt, dynamic, c2w, K))
     init = simulate_ba_init(gt, factor=8, noise=0.15, scale_jitter=0.1, seed=args.seed)
     return {"rgb": rgb, "gt": gt, "dynamic": dynamic, "c2w": c2w, "K": K,
             "init": init, "static_prob": 1.0 - _down_mask(dynamic, 8)}
+
+
+def _cached(folder: str | None, name: str, compute) -> dict:
+    """``compute()``'s dict of arrays, read from / written to ``folder/name.npz`` when a
+    folder is given."""
+    if folder is None:
+        return compute()
+    path = Path(folder, f"{name}.npz")
+    if path.is_file():
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+    inputs = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **inputs)
+    return inputs
 
 
 def _wp_pose_inputs(rgb, gt, dynamic, gt_c2w, K) -> dict:
@@ -156,6 +176,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init", choices=["simulated", "wp-pose"], default="simulated",
                     help="initial poses/disparity: GT poses + degraded GT depth, or the real pose stage")
+    ap.add_argument("--inputs-cache", metavar="DIR",
+                    help="with --init wp-pose: reuse / store the pose stage's output as DIR/<sequence>-<frames>f.npz")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = CVDConfig(stage1_iters=args.stage1_iters, stage2_iters=args.stage2_iters,

@@ -10,7 +10,7 @@ from _videodepth_data import hololens_clip
 from eval.metrics import depth_metrics
 from videodepth.cvd import CVDConfig, _PairTerms, _Priors, align_prior_scale, optimize_depth
 from videodepth.flow import (DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid,
-                             geometric_flow)
+                             geometric_flow, patch_zncc)
 from videodepth.metrics import simulate_ba_init, temporal_consistency
 from wildpose.errors import InputError
 
@@ -119,6 +119,71 @@ def test_guided_dis_flow_matches_generator_ground_truth():
     assert min(valid_frac) > 0.75  # 0.81 at step 15, 0.94-0.98 at step 4
     assert np.median(err) < 0.2  # 0.12 px
     assert np.mean(err) < 0.5  # 0.32 px
+
+
+def test_patch_zncc_scores_true_and_false_correspondences():
+    rng = np.random.default_rng(0)
+    img = ndimage.gaussian_filter(rng.uniform(0, 1, (40, 60)), 1.0).astype(np.float32)
+    shifted = np.roll(img, 3, axis=1)  # p_j = p_i + (3, 0)
+    flow = np.zeros((40, 60, 2), np.float32)
+    flow[..., 0] = 3.0
+    inner = (slice(5, -5), slice(5, -8))
+    assert patch_zncc(img, shifted, flow)[inner].min() > 0.99
+    assert np.median(patch_zncc(img, shifted, -flow)[inner]) < 0.5  # 6 px off
+    assert patch_zncc(img, 1 - shifted, flow)[inner].max() < -0.99  # inverted contrast
+    flat = np.full_like(img, 0.5)
+    assert (patch_zncc(flat, flat, flow) == -1).all()
+
+
+def test_patch_correlation_rejects_flows_that_only_repeat_a_wrong_guide():
+    # Guided DIS returns the guide where it finds no residual, and guides of one (wrong)
+    # geometry in both directions agree, so the forward-backward check passes such flows.
+    # On a generated scene: with the guide of the true poses the patch correlation keeps
+    # nearly every accurate vector; with a guide rotated by 25 degrees every vector that
+    # passes the forward-backward check is wrong, and the correlation rejects most of them.
+    from wildpose.synth import SceneConfig, generate
+
+    seq = generate(SceneConfig(height=120, width=160, frames=16, seed=0, dynamic=2))
+    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255 for f in seq.rgb]
+    w2c = np.linalg.inv(seq.c2w)
+    yaw = np.eye(4)
+    yaw[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(25), 0.0]))[0]
+    provider, thresh = DISFlow(), FlowConfig().min_zncc
+    counts = {"good": 0, "good_kept": 0, "bad": 0, "bad_rejected": 0}
+    for i, j in ((0, 4), (5, 9), (10, 14), (0, 15)):
+        gt, occluded, _ = seq.flow(i, j)
+        for wrong, T in ((False, w2c[j] @ seq.c2w[i]), (True, yaw @ w2c[j] @ seq.c2w[i])):
+            fwd = provider(seq.rgb[i], seq.rgb[j], geometric_flow(1 / seq.depth[i], T, seq.intrinsics))
+            bwd = provider(seq.rgb[j], seq.rgb[i],
+                           geometric_flow(1 / seq.depth[j], np.linalg.inv(T), seq.intrinsics))
+            ok = fb_valid(fwd, bwd) & ~occluded
+            err = np.linalg.norm(fwd - gt, axis=-1)
+            corr = patch_zncc(gray[i], gray[j], fwd) >= thresh
+            if wrong:
+                assert (err[ok] > 3).all()
+                counts["bad"] += ok.sum()
+                counts["bad_rejected"] += (ok & ~corr).sum()
+            else:
+                counts["good"] += (ok & (err < 1)).sum()
+                counts["good_kept"] += (ok & (err < 1) & corr).sum()
+    assert counts["bad"] > 500  # 1777: 2.3 % of the visible pixels pass the check
+    assert counts["good_kept"] > 0.95 * counts["good"]  # 0.989
+    assert counts["bad_rejected"] > 0.5 * counts["bad"]  # 0.69
+
+
+def test_step_flow_validity_includes_the_patch_check():
+    from wildpose.synth import SceneConfig, generate
+
+    seq = generate(SceneConfig(height=60, width=80, frames=6, seed=1, dynamic=0))
+    on = compute_step_flows(seq.rgb, DISFlow(), FlowConfig(steps=(2,)))[0]
+    off = compute_step_flows(seq.rgb, DISFlow(), FlowConfig(steps=(2,), min_zncc=-1))[0]
+    assert np.array_equal(on.fwd, off.fwd)
+    assert not (on.fwd_valid & ~off.fwd_valid).any() and not (on.bwd_valid & ~off.bwd_valid).any()
+    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255 for f in seq.rgb]
+    expect = off.fwd_valid[1] & (patch_zncc(gray[1], gray[3], off.fwd[1]) >= FlowConfig().min_zncc)
+    assert np.array_equal(on.fwd_valid[1], expect)
+    with pytest.raises(InputError):
+        FlowConfig(zncc_patch=4)
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,8 @@ Losses (weights of :class:`CVDConfig`, as in MegaSaM):
   flow target ``p + flow``;
 - flow reprojection ``|proj(T_ji X_i) - (p + flow)|`` (pixels);
   both in the uncertainty form ``r * u + c * log(1 / u)`` with u in (0, 1] per source pixel,
-  and weighted by the source pixel's static probability and the forward-backward validity;
+  and weighted by the source pixel's static probability and the flow's validity
+  (forward-backward and patch-correlation checks, :class:`~videodepth.flow.FlowConfig`);
 - scale-invariant log loss to the initial disparity (per frame);
 - multi-scale gradient matching of log disparity to the initial one (scales 1, 2, 4, 8);
 - normal consistency with the initial normals, weighted by an edge-aware alpha.
@@ -58,7 +59,7 @@ class CVDConfig:
     """Settings of the consistent-depth optimisation.
 
     Attributes:
-        flow: flow pairs and forward-backward threshold (:class:`~videodepth.flow.FlowConfig`).
+        flow: flow pairs and validity thresholds (:class:`~videodepth.flow.FlowConfig`).
         stage1_iters, stage1_lr: Adam over per-frame log-scale and shift (MegaSaM: 100, 1e-2).
         stage1_stride: pixel subgrid step of the pair terms in stage 1 (2 parameters per frame
             need few pixels).

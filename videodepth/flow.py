@@ -1,4 +1,5 @@
-"""Optical-flow pairs for consistent video depth, with forward-backward validity.
+"""Optical-flow pairs for consistent video depth, with forward-backward and patch-correlation
+validity.
 
 Flow convention (docs/conventions.md): a flow from frame i to frame j is ``[H, W, 2]`` (du, dv)
 with ``p_j = p_i + flow(p_i)``. Pairs are ``(i, i + s)`` for the step sizes of
@@ -17,8 +18,8 @@ import numpy as np
 from wildpose.errors import InputError
 from wildpose.frontend.classical import dis_flow
 
-__all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "geometric_flow",
-           "compute_step_flows"]
+__all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "patch_zncc",
+           "geometric_flow", "compute_step_flows"]
 
 
 class FlowProvider(Protocol):
@@ -76,10 +77,22 @@ class FlowConfig:
         steps: frame offsets s of the pairs (i, i + s); MegaSaM uses (1, 2, 4, 8, 15).
         fb_thresh: a forward vector is valid where ``|f(p) + b(p + f(p))| <`` this (pixels of
             the flow's resolution; 1.0 as in MegaSaM).
+        min_zncc: a vector is valid only where the zero-normalised cross-correlation of the
+            ``zncc_patch`` x ``zncc_patch`` grey patches around p in frame i and around
+            ``p + f(p)`` in frame j (:func:`patch_zncc`) is at least this; -1 disables it.
+            The forward-backward check alone is circular for guided flows: where DIS finds
+            no residual, both directions return the guide, and a guide from a wrong geometry
+            passes it (hololens with wp-pose's poses: 98-100 % of the step >= 4 vectors that
+            passed were more than 10 px off, BENCHMARKS.md); the patch correlation looks at
+            the images only. At 0.6, 80 % of hololens' step >= 4 vectors with the true
+            poses' guide that pass both checks are within 3 px.
+        zncc_patch: odd patch size in pixels.
     """
 
     steps: tuple[int, ...] = (1, 2, 4, 8, 15)
     fb_thresh: float = 1.0
+    min_zncc: float = 0.6
+    zncc_patch: int = 7
 
     def __post_init__(self) -> None:
         self.steps = tuple(int(s) for s in self.steps)
@@ -87,6 +100,9 @@ class FlowConfig:
             raise InputError(f"flow steps must be distinct positive integers, got {self.steps}")
         if self.fb_thresh <= 0:
             raise InputError(f"fb_thresh must be > 0, got {self.fb_thresh}")
+        if not -1 <= self.min_zncc <= 1 or self.zncc_patch < 3 or self.zncc_patch % 2 == 0:
+            raise InputError(f"need -1 <= min_zncc <= 1 and an odd zncc_patch >= 3, got "
+                             f"{self.min_zncc}, {self.zncc_patch}")
 
 
 @dataclass
@@ -97,7 +113,8 @@ class StepFlows:
         step: s.
         fwd, bwd: ``[N - s, h, w, 2]`` float32 flows i -> i + s and i + s -> i (row k holds the
             pair (k, k + s)), so that pairs are shifted slices of the frame stack.
-        fwd_valid, bwd_valid: ``[N - s, h, w]`` bool forward-backward validity of each.
+        fwd_valid, bwd_valid: ``[N - s, h, w]`` bool validity of each (forward-backward and
+            patch-correlation checks).
     """
 
     step: int
@@ -138,6 +155,28 @@ def fb_valid(fwd: np.ndarray, bwd: np.ndarray, thresh: float = 1.0) -> np.ndarra
     return inside & (err < thresh)
 
 
+def patch_zncc(gray_i: np.ndarray, gray_j: np.ndarray, flow: np.ndarray, patch: int = 7) -> np.ndarray:
+    """Zero-normalised cross-correlation of the patches that a flow puts in correspondence.
+
+    Args:
+        gray_i, gray_j: ``[h, w]`` float32 grey images; flow: ``[h, w, 2]`` i -> j.
+        patch: odd patch size.
+    Returns:
+        ``[h, w]`` float32 in [-1, 1]: the correlation of frame i's patch around p with frame
+        j warped by the flow (``j(q + flow(q))`` for q in the patch); -1 where a patch is flat.
+    """
+    warped = _sample_bilinear(gray_j, _pixel_grid(*gray_i.shape) + flow)
+
+    def box(x: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(x, -1, (patch, patch), borderType=cv2.BORDER_REFLECT)
+
+    mi, mj = box(gray_i), box(warped)
+    var = (box(gray_i * gray_i) - mi * mi) * (box(warped * warped) - mj * mj)
+    cov = box(gray_i * warped) - mi * mj
+    flat = var < 1e-12
+    return np.where(flat, -1.0, cov / np.sqrt(np.where(flat, 1.0, var))).astype(np.float32)
+
+
 def geometric_flow(disp: np.ndarray, T_ji: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     """Flow ``[h, w, 2]`` that camera motion induces on frame i.
 
@@ -164,7 +203,7 @@ def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowC
     Args:
         frames: ``[N, h, w, 3]`` uint8 RGB at the flow resolution.
         provider: flow function (default choice: :class:`DISFlow`).
-        config: step sizes and forward-backward threshold.
+        config: step sizes and validity thresholds.
         guide: optional ``(disp [N, h, w], c2w [N, 4, 4], intrinsics [4])``: the flow that
             these induce (:func:`geometric_flow`) is given to the provider as its initial flow.
         progress: optional callable ``progress(n_done_pairs)`` for progress bars.
@@ -174,6 +213,7 @@ def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowC
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise InputError(f"flow frames must be [N, h, w, 3] uint8, got {frames.shape} {frames.dtype}")
     n = frames.shape[0]
+    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 for f in frames]
     if guide is not None:
         disp, c2w, K = guide
         w2c = np.linalg.inv(c2w)
@@ -182,12 +222,18 @@ def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowC
         init = None if guide is None else geometric_flow(disp[i], w2c[j] @ c2w[i], K)
         return provider(frames[i], frames[j], init)
 
+    def valid(i: int, j: int, f_ij: np.ndarray, f_ji: np.ndarray) -> np.ndarray:
+        ok = fb_valid(f_ij, f_ji, config.fb_thresh)
+        if config.min_zncc > -1:
+            ok &= patch_zncc(gray[i], gray[j], f_ij, config.zncc_patch) >= config.min_zncc
+        return ok
+
     out = []
     for s in (s for s in config.steps if s < n):
         fwd = np.stack([flow(k, k + s) for k in range(n - s)])
         bwd = np.stack([flow(k + s, k) for k in range(n - s)])
-        fv = np.stack([fb_valid(f, b, config.fb_thresh) for f, b in zip(fwd, bwd)])
-        bv = np.stack([fb_valid(b, f, config.fb_thresh) for f, b in zip(fwd, bwd)])
+        fv = np.stack([valid(k, k + s, f, b) for k, (f, b) in enumerate(zip(fwd, bwd))])
+        bv = np.stack([valid(k + s, k, b, f) for k, (f, b) in enumerate(zip(fwd, bwd))])
         out.append(StepFlows(s, fwd, bwd, fv, bv))
         if progress is not None:
             progress(2 * (n - s))
