@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from wildpose.errors import InputError, MissingInputError
 from wildpose.io.atomic import atomic_write_bytes, atomic_write_text
+from wildpose.io.outputs import read_tum as read_tum_file
 from wildpose.io.outputs import write_tum
 
 __all__ = [
@@ -30,7 +31,6 @@ __all__ = [
     "read_numeric_rows",
     "read_prediction",
     "read_tum",
-    "tum_to_c2w",
     "write_tum",
 ]
 
@@ -48,19 +48,6 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
     u = u.copy()
     u[..., :, 2] *= d[..., None]
     return u @ vt
-
-
-def tum_to_c2w(rows: np.ndarray) -> np.ndarray:
-    """``[N, 7]`` (tx, ty, tz, qx, qy, qz, qw) -> ``[N, 4, 4]`` float64 matrices.
-
-    Quaternions need not be normalised (scipy normalises); a zero quaternion raises.
-    """
-    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 7)
-    out = np.tile(np.eye(4), (len(rows), 1, 1))
-    if len(rows):
-        out[:, :3, :3] = Rotation.from_quat(rows[:, 3:7]).as_matrix()
-        out[:, :3, 3] = rows[:, :3]
-    return out
 
 
 def c2w_to_tum(c2w: np.ndarray) -> np.ndarray:
@@ -108,21 +95,19 @@ def read_matrix_rows(path: Path, rows_per_pose: int) -> np.ndarray:
 
 
 def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM trajectory.
+    """Read a TUM trajectory whose timestamps must increase (a prediction).
 
     Returns:
         timestamps ``[N]`` float64 seconds, c2w ``[N, 4, 4]`` float64.
     """
-    data = read_numeric_rows(path, 8)
-    t = data[:, 0]
+    t, c2w = read_tum_file(path)
+    if not len(t):
+        raise InputError(f"{path}: no data lines")
     if np.any(np.diff(t) <= 0):
         bad = int(np.argmax(np.diff(t) <= 0))
-        raise InputError(f"{path}: timestamps must increase (line {bad + 2}: {t[bad + 1]!r} "
+        raise InputError(f"{path}: timestamps must increase (entry {bad + 2}: {t[bad + 1]!r} "
                          f"after {t[bad]!r})")
-    try:
-        return t, tum_to_c2w(data[:, 1:])
-    except ValueError as e:
-        raise InputError(f"{path}: bad quaternion ({e})") from None
+    return t, c2w
 
 
 @dataclass

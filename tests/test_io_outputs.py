@@ -47,7 +47,7 @@ def test_tum_read_by_evo(tmp_path):
 
 def test_tum_errors(tmp_path):
     (tmp_path / "bad.tum").write_text("0 1 2 3 0 0 0 1\n1 2 3 4 0 0 1\n")
-    with pytest.raises(InputError, match="bad.tum line 2"):
+    with pytest.raises(InputError, match="bad.tum:2: expected 8 numbers"):
         read_tum(tmp_path / "bad.tum")
     c2w = _poses(3)
     c2w[1, :3, :3] *= 1.1

@@ -35,3 +35,28 @@ def test_keyframe_locator_refuses_unrelated_views():
     b = generate(SceneConfig(height=240, width=320, frames=2, motion="linear", dynamic=0, seed=2))
     loc = KeyframeLocator(a.intrinsics)
     assert loc.locate(loc.describe(a.rgb[0]), _gt_disparity(a, 0), loc.describe(b.rgb[1])) is None
+
+
+def test_motion_mask_keeps_the_moving_region_and_ba_drops_its_border():
+    from wildpose.frontend.base import EdgeUpdate
+    from wildpose.frontend.classical import ResidualMotionMasker
+    from wildpose.geometry.projective import pixel_grid
+
+    h, w = 30, 40
+    gen = torch.Generator().manual_seed(0)
+    coords = pixel_grid(h, w)[None]
+    target = coords + 0.05 * torch.randn(1, h, w, 2, generator=gen)
+    moving = torch.zeros(1, h, w, dtype=torch.bool)
+    moving[0, 10:20, 12:24] = True
+    target[moving] += torch.tensor([2.0, -1.0])
+    upd = EdgeUpdate(target=target, weight=torch.ones(1, h, w, 2), damping=torch.zeros(1, h, w))
+    masker = ResidualMotionMasker()
+    m = masker.mask({}, {}, {}, upd, coords, torch.ones(1, h, w, dtype=torch.bool))
+    flagged = m < 0.5
+    iou = (flagged & moving).sum() / (flagged | moving).sum()
+    assert iou > 0.95, float(iou)  # at most the region's corners are lost, nothing spreads
+    # BA weights also drop the cells bordering the region (their flow mixes both motions).
+    dropped = masker.ba_weight(m) < 0.5
+    ring = F.max_pool2d(moving[:, None].float(), 3, 1, 1)[:, 0].bool() & ~moving
+    assert dropped[ring].float().mean() > 0.9 and not dropped[~F.max_pool2d(
+        moving[:, None].float(), 5, 1, 2)[:, 0].bool()].any()

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from eval.metrics.trajectory import associate
-from eval.io import read_numeric_rows, tum_to_c2w
+from eval.io import read_numeric_rows, read_tum_file
 from wildpose.errors import InputError, MissingInputError
 
 __all__ = ["Sequence", "attach_masks", "load_tum_layout", "png_depth_reader", "read_rgb", "read_tum_list"]
@@ -195,12 +195,11 @@ def read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
 
 def read_tum_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """A TUM ``groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``), sorted by time."""
-    data = read_numeric_rows(path, 8)
-    data = data[np.argsort(data[:, 0], kind="stable")]
-    try:
-        return data[:, 0], tum_to_c2w(data[:, 1:])
-    except ValueError as e:
-        raise InputError(f"{path}: bad quaternion ({e})") from None
+    t, c2w = read_tum_file(path)
+    if not len(t):
+        raise InputError(f"{path}: no data lines")
+    order = np.argsort(t, kind="stable")
+    return t[order], c2w[order]
 
 
 def image_size_of(path: Path) -> tuple[int, int]:

@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -46,6 +48,9 @@ class DISConfig:
     from those its flow was initialised with."""
     damping: float = 1e-3
     """Constant disparity damping eta."""
+    workers: int = 2
+    """Edges whose flows are computed concurrently (one DIS instance per thread; OpenCV
+    releases the GIL, so two cores compute two pairs at once)."""
 
 
 def _gray(image: Tensor, factor: int) -> np.ndarray:
@@ -81,8 +86,17 @@ class DISFlowOperator(UpdateOperator):
             raise ValueError(f"unknown DIS preset {self.cfg.preset!r}; choose {sorted(_PRESETS)}")
         if self.cfg.downsample not in (1, 2, 4):
             raise ValueError(f"DISConfig.downsample must be 1, 2 or 4, got {self.cfg.downsample}")
-        self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.cfg.preset])
+        if self.cfg.workers < 1:
+            raise ValueError(f"DISConfig.workers must be at least 1, got {self.cfg.workers}")
+        self._local = threading.local()
+        self._executor = ThreadPoolExecutor(self.cfg.workers) if self.cfg.workers > 1 else None
         self._pool = 8 // self.cfg.downsample  # flow pixels per 1/8-res cell
+
+    def _dis(self):
+        """This thread's DIS instance (they keep per-call state, so threads cannot share one)."""
+        if not hasattr(self._local, "dis"):
+            self._local.dis = cv2.DISOpticalFlow_create(_PRESETS[self.cfg.preset])
+        return self._local.dis
 
     def encode(self, image: Tensor) -> Features:
         return {"gray": torch.from_numpy(_gray(image, self.cfg.downsample))}
@@ -131,8 +145,7 @@ class DISFlowOperator(UpdateOperator):
                                mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
             return (self._pool * up).numpy()
 
-        def store(e, fwd, bwd, src, dst):
-            conf = self._confidence(src, dst, fwd, bwd)
+        def store(e, fwd, conf):
             p = self._pool
             f8 = F.avg_pool2d(torch.from_numpy(fwd).permute(2, 0, 1)[None], p)[0].permute(1, 2, 0) / p
             c8 = F.avg_pool2d(torch.from_numpy(conf)[None, None], p)[0, 0]
@@ -140,19 +153,30 @@ class DISFlowOperator(UpdateOperator):
             state["weight"][e] = c8[..., None].expand(h, w, 2)
             state["init"][e] = coords8[e]
             state["computed"][e] = True
-            done.add(e)
 
+        # Pairs: each edge once, with its reverse edge (if also stale) sharing its flows.
+        pairs = []
         for e in todo:
-            if e in done:
-                continue
-            src = frames_i["gray"][e].numpy()
-            dst = frames_j["gray"][e].numpy()
-            fwd = dis_flow(self._dis, src, dst, dis_init(e))
             rev = position.get((fid_j[e], fid_i[e]))
-            bwd = dis_flow(self._dis, dst, src, dis_init(rev) if rev is not None else -fwd)
-            store(e, fwd, bwd, src, dst)
-            if rev is not None and rev not in done:
-                store(rev, bwd, fwd, dst, src)
+            if e not in done:
+                pairs.append((e, rev))
+                done.add(e)
+                if rev is not None:
+                    done.add(rev)
+
+        def flows(pair):
+            e, rev = pair
+            src, dst = frames_i["gray"][e].numpy(), frames_j["gray"][e].numpy()
+            fwd = dis_flow(self._dis(), src, dst, dis_init(e))
+            bwd = dis_flow(self._dis(), dst, src, dis_init(rev) if rev is not None else -fwd)
+            conf_rev = self._confidence(dst, src, bwd, fwd) if rev is not None else None
+            return fwd, self._confidence(src, dst, fwd, bwd), bwd, conf_rev
+
+        run = self._executor.map if self._executor is not None and len(pairs) > 1 else map
+        for (e, rev), (fwd, conf, bwd, conf_rev) in zip(pairs, run(flows, pairs)):
+            store(e, fwd, conf)
+            if rev is not None:
+                store(rev, bwd, conf_rev)
         return state
 
     def _confidence(self, src, dst, fwd, bwd) -> np.ndarray:
@@ -191,8 +215,9 @@ class ResidualMotionMasker(MotionMasker):
              coords: Tensor, valid: Tensor) -> Tensor:
         res = (update.target - coords).norm(dim=-1)  # [E, h, w]
         conf = update.weight.mean(-1)
-        # Spatial coherence: moving objects are regions, flow noise is not.
-        res = F.avg_pool2d(res[:, None], 3, stride=1, padding=1, count_include_pad=False)[:, 0]
+        # Spatial coherence: moving objects are regions, flow noise is not. A median keeps
+        # the regions' borders where they are (a mean spreads them by a cell).
+        res = _median3x3(res)
         trusted = (conf > self.cfg.min_confidence) & valid
         sigma = _masked_median(res, trusted) * 1.4826
         tau = (self.cfg.k_sigma * sigma).clamp(min=self.cfg.min_threshold)
@@ -202,6 +227,13 @@ class ResidualMotionMasker(MotionMasker):
         # BA also drops one cell around moving regions: object borders mix both motions.
         # The masks themselves (the per-frame output) keep the objects' extent.
         return -F.max_pool2d(-masks[:, None], 3, stride=1, padding=1)[:, 0]
+
+
+def _median3x3(x: Tensor) -> Tensor:
+    """3x3 median filter of [E, h, w] maps (edge pixels replicated)."""
+    e, h, w = x.shape
+    padded = F.pad(x[:, None], (1, 1, 1, 1), mode="replicate")
+    return F.unfold(padded, 3).reshape(e, 9, h, w).median(dim=1).values
 
 
 def _masked_median(x: Tensor, mask: Tensor) -> Tensor:

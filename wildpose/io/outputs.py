@@ -140,22 +140,26 @@ def tum_lines(timestamps, c2w) -> list[str]:
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Reads a TUM trajectory: timestamps [N] float64 and camera-to-world poses [N, 4, 4]."""
+    """Reads a TUM trajectory (``timestamp tx ty tz qx qy qz qw`` lines; ``#`` comments,
+    blank lines and comma separators allowed): timestamps [N] float64 and camera-to-world
+    poses [N, 4, 4], in file order."""
     path = Path(path)
     if not path.is_file():
         raise MissingInputError(f"trajectory file not found: {path}")
     rows = []
     for k, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
+        line = line.split("#", 1)[0].replace(",", " ").strip()
+        if not line:
             continue
         try:
             row = [float(x) for x in line.split()]
         except ValueError:
             row = []
         if len(row) != 8 or not np.isfinite(row).all():
-            raise InputError(f"{path} line {k}: expected 8 numbers 'timestamp tx ty tz qx qy qz "
+            raise InputError(f"{path}:{k}: expected 8 numbers 'timestamp tx ty tz qx qy qz "
                              f"qw', got {line!r}")
+        if not any(row[4:]):
+            raise InputError(f"{path}:{k}: the quaternion is zero")
         rows.append(row)
     data = np.array(rows, dtype=np.float64).reshape(-1, 8)
     c2w = np.tile(np.eye(4), (len(data), 1, 1))

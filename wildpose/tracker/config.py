@@ -22,6 +22,9 @@ class TrackerConfig:
     """Frame distance below which the second-newest keyframe is redundant and removed."""
     window: int = 16
     """Keyframes in the sliding window of the frontend BA."""
+    fixed_poses: int = 1
+    """The oldest keyframes the window's edges touch that stay fixed in the frontend BA
+    (DROID-SLAM fixes one; two would also fix the monocular scale, measured no better)."""
     radius: int = 2
     nms: int = 1
     frontend_thresh: float = 16.0

@@ -74,16 +74,18 @@ def fill_trajectory(tracker, frames_again, static: bool):
 
 
 def _keyframe_static(tracker) -> np.ndarray:
-    """Mean over each keyframe's out-edges of the final motion masks (1 where none)."""
+    """Per keyframe, the most static of its out-edges' final motion masks (1 where it has none)."""
     n = len(tracker.store)
     out = np.ones((n, tracker.h, tracker.w), dtype=np.float32)
     if tracker.global_edges is None or tracker.global_edges[2] is None:
         return out
     ii, _, masks = tracker.global_edges
-    s = torch.zeros(n, tracker.h, tracker.w).index_add(0, ii, masks.float())
-    c = torch.zeros(n).index_add(0, ii, torch.ones(ii.numel()))
-    has = c > 0
-    out[has.numpy()] = (s[has] / c[has][:, None, None]).numpy()
+    # A keyframe pixel is static if one of its edges explains it rigidly: the others may
+    # see it occluded or leaving the view, where the flow has nothing to match.
+    best = torch.full((n, tracker.h, tracker.w), -1.0).scatter_reduce(
+        0, ii[:, None, None].expand_as(masks), masks.float(), "amax")
+    has = torch.zeros(n, dtype=torch.bool).index_fill(0, ii, True)
+    out[has.numpy()] = best[has].numpy()
     return out
 
 

@@ -221,7 +221,10 @@ class Tracker:
         # Locate the new keyframe first against the older ones, whose disparities are
         # settled (a PnP-like start), then refine everything in the window.
         self._rounds(cfg.iters_locate, t0=t, select=self.graph.jj == t, motion_only=True)
-        t0 = max(1, t - cfg.window)
+        # Edges to keyframes older than the window age out, so without this the window
+        # would hold no fixed pose and its pose, scale included, would drift freely.
+        oldest = int(torch.minimum(self.graph.ii, self.graph.jj).min())
+        t0 = min(t, max(1, t - cfg.window, oldest + cfg.fixed_poses))
         self._rounds(cfg.iters_new, t0=t0)
         if t >= 3:
             # With the new keyframe in place, the previous one may go if it adds nothing to
