@@ -164,9 +164,11 @@ class DISFlowOperator(UpdateOperator):
                 if rev is not None:
                     done.add(rev)
 
+        gray_i, gray_j = frames_i["gray"], frames_j["gray"]  # stacked once, before the threads
+
         def flows(pair):
             e, rev = pair
-            src, dst = frames_i["gray"][e].numpy(), frames_j["gray"][e].numpy()
+            src, dst = gray_i[e].numpy(), gray_j[e].numpy()
             fwd = dis_flow(self._dis(), src, dst, dis_init(e))
             bwd = dis_flow(self._dis(), dst, src, dis_init(rev) if rev is not None else -fwd)
             conf_rev = self._confidence(dst, src, bwd, fwd) if rev is not None else None
