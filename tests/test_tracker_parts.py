@@ -60,3 +60,30 @@ def test_motion_mask_keeps_the_moving_region_and_ba_drops_its_border():
     ring = F.max_pool2d(moving[:, None].float(), 3, 1, 1)[:, 0].bool() & ~moving
     assert dropped[ring].float().mean() > 0.9 and not dropped[~F.max_pool2d(
         moving[:, None].float(), 5, 1, 2)[:, 0].bool()].any()
+
+
+def test_warmup_geometry_from_corners_ignores_moving_objects():
+    seq = generate(SceneConfig(height=240, width=320, frames=60, motion="handheld", dynamic=3,
+                               coverage=0.3, seed=5))
+    frames = [0, 12, 23, 35, 47, 54, 58]
+    loc = KeyframeLocator(seq.intrinsics)
+    geo = loc.initialize([loc.describe(seq.rgb[k]) for k in frames])
+    assert geo is not None and len(geo.w2c) >= 5
+    gt = np.linalg.inv(seq.c2w[frames]) @ seq.c2w[frames[0]]
+    far = len(geo.w2c) - 1
+    scale = np.linalg.norm(gt[far, :3, 3]) / np.linalg.norm(geo.w2c[far, :3, 3])
+    for k in range(1, len(geo.w2c)):
+        rot = np.degrees(np.linalg.norm(Rotation.from_matrix(
+            geo.w2c[k, :3, :3].T @ gt[k, :3, :3]).as_rotvec()))
+        assert rot < 1.0, (k, rot)
+        assert np.linalg.norm(geo.w2c[k, :3, 3] * scale - gt[k, :3, 3]) < 0.15 * np.linalg.norm(gt[far, :3, 3])
+    # Disparities: median inverse depth of the corners, in the geometry's scale.
+    true_disp = np.median(1 / seq.depth[0][~seq.dynamic_mask[0]])
+    assert 0.5 < geo.disparity[0] / (true_disp * scale) < 2.0
+
+
+def test_warmup_geometry_is_refused_under_pure_rotation():
+    seq = generate(SceneConfig(height=240, width=320, frames=12, motion="rotation", dynamic=0,
+                               speed_px=6, seed=4))
+    loc = KeyframeLocator(seq.intrinsics)
+    assert loc.initialize([loc.describe(seq.rgb[k]) for k in (0, 4, 8, 11)]) is None

@@ -103,6 +103,7 @@ class Tracker:
         self.filter = MotionFilter(self.cfg.motion_thresh)
         self.locator = KeyframeLocator(intrinsics, self.cfg.two_view) if self.cfg.two_view else None
         self._newest_view = None  # the newest keyframe's corners (a TwoView)
+        self._warmup_views = []  # the warm-up keyframes' corners
         self.initialized = False
         self.frames: list[tuple[int, float]] = []
         self.pair_state: dict[tuple[int, int], tuple[dict, dict]] = {}
@@ -175,6 +176,8 @@ class Tracker:
         view = self.locator.describe(image) if self.locator is not None else None
         pose = self._initial_pose(frame_index, view) if n else None
         self._newest_view = view
+        if not self.initialized and view is not None:
+            self._warmup_views.append(view)
         self.store.append(frame_index, timestamp, feats, pose=pose, disp=disp, prior=prior)
         self.counts["keyframes_added"] += 1
 
@@ -198,6 +201,7 @@ class Tracker:
 
     def _initialize(self):
         n = len(self.store)
+        self._start_from_corners()
         pairs = [(i, j) for i in range(n) for j in range(n) if i != j and abs(i - j) <= 3]
         self._add_edges(pairs)
         self._rounds(self.cfg.warmup_iters, t0=1)
@@ -207,6 +211,33 @@ class Tracker:
         self._add_edges(extra)
         self._rounds(self.cfg.warmup_iters, t0=1)
         self.initialized = True
+
+    def _start_from_corners(self):
+        """Start the warm-up from two-view geometry of tracked corners where they determine
+        it: BA from constant-velocity poses and constant disparities can settle in a wrong
+        basin when moving objects cover much of the view."""
+        views, self._warmup_views = self._warmup_views, []
+        if self.locator is None or len(views) != len(self.store):
+            return
+        geo = self.locator.initialize(views)
+        if geo is None:
+            log.debug("warm-up: corners do not determine the two-view geometry")
+            return
+        store, m = self.store, len(geo.w2c)
+        M = torch.from_numpy(geo.w2c)
+        # The store's world is the first keyframe's camera, as the geometry's.
+        poses = store.poses.clone()
+        poses[:m] = se3_from_matrix(M).to(poses.dtype)
+        disps = store.disps.clone()
+        disps[:m] = torch.from_numpy(geo.disparity).to(disps.dtype)[:, None, None]
+        f = store.frame_index
+        for k in range(m, len(store)):  # beyond the corners' reach: constant velocity
+            ratio = (f[k] - f[k - 1]) / max(f[k - 1] - f[k - 2], 1)
+            step = se3_log(se3_mul(poses[k - 1], se3_inv(poses[k - 2]))) * ratio
+            poses[k] = se3_mul(se3_exp(step), poses[k - 1])
+            disps[k] = disps[k - 1]
+        store.poses, store.disps = poses, disps
+        self.counts["warmup_from_corners"] = m
 
     def _frontend_step(self):
         cfg = self.cfg

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["TwoViewConfig", "TwoView", "KeyframeLocator"]
+__all__ = ["TwoViewConfig", "TwoView", "KeyframeLocator", "WarmupGeometry"]
 
 
 @dataclass
@@ -41,6 +41,29 @@ class TwoViewConfig:
     """Fewer inliers than this: no estimate (the tracker falls back to constant velocity)."""
     min_inlier_ratio: float = 0.3
     """Fewer than this fraction of the tracked corners agreeing: no estimate."""
+    hypotheses: int = 8
+    """Warm-up geometries tried (all corners, then random halves): the one placing the most
+    corners in every view wins."""
+    agree_px: float = 2.0
+    """Reprojection error (working-resolution pixels) within which a corner agrees with a
+    warm-up geometry."""
+    min_parallax_deg: float = 1.0
+    """Median triangulation angle below which the warm-up's two-view geometry is
+    undetermined (mostly rotation): the warm-up then starts from constant velocity."""
+
+
+@dataclass
+class WarmupGeometry:
+    """Starting geometry of the warm-up keyframes from their tracked corners.
+
+    w2c: [m, 4, 4] world-to-camera of the first m keyframes (those that enough corners
+    reach; m >= 3), world = the first keyframe's camera, scaled so that the median depth of
+    the triangulated corners in the first keyframe is 1.
+    disparity: [m] median inverse depth of the triangulated corners in each of them.
+    """
+
+    w2c: np.ndarray
+    disparity: np.ndarray
 
 
 @dataclass
@@ -72,14 +95,8 @@ class KeyframeLocator:
 
     def _track(self, a: TwoView, b: TwoView) -> tuple[np.ndarray, np.ndarray]:
         """Corners of a [n, 2] and where they are in b [n, 2], for the tracks that pass both ways."""
-        lk = dict(winSize=(21, 21), maxLevel=self.cfg.levels,
-                  criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-        p0 = a.corners.reshape(-1, 1, 2)
-        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(a.gray, b.gray, p0, None, **lk)
-        back, ok2, _ = cv2.calcOpticalFlowPyrLK(b.gray, a.gray, p1, None, **lk)
-        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
-        keep = (ok1.ravel() == 1) & (ok2.ravel() == 1) & (fb < self.cfg.fb_px)
-        return p0.reshape(-1, 2)[keep], p1.reshape(-1, 2)[keep]
+        p1, ok = self._follow(a.gray, b.gray, a.corners)
+        return a.corners.reshape(-1, 2)[ok], p1[ok]
 
     def locate(self, a: TwoView, disp_a: np.ndarray, b: TwoView) -> tuple[np.ndarray, np.ndarray] | None:
         """Motion (R [3, 3], t [3]) from frame a's camera to frame b's, ``x_b = R x_a + t``,
@@ -105,12 +122,167 @@ class KeyframeLocator:
             return None
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         rays = np.stack([(pa[ok, 0] - cx) / fx, (pa[ok, 1] - cy) / fy, np.ones(int(ok.sum()))], 1)
-        X = rays / d[ok, None]
+        pose = self._pnp(rays / d[ok, None], pb[ok])
+        return None if pose is None else (pose[:3, :3], pose[:3, 3])
+
+    def initialize(self, views: list[TwoView]) -> WarmupGeometry | None:
+        """Relative poses of the warm-up keyframes ``views`` (in order) without any map.
+
+        Corners of the first view are tracked through the others (consecutive LK, checked
+        both ways). The essential matrix between the first view and the furthest one that
+        enough corners reach gives two poses and the triangulated corners; PnP places the
+        views in between, which also decide which corners are static (:meth:`_multi_view`).
+        None when the corners do not determine it (too few, fewer than three views, or too
+        little parallax: a camera that mostly turns).
+        """
+        cfg = self.cfg
+        if len(views) < 3 or len(views[0].corners) < cfg.min_inliers:
+            return None
+        tracks = [views[0].corners.astype(np.float32)]
+        alive = [np.ones(len(tracks[0]), bool)]
+        for a, b in zip(views[:-1], views[1:]):
+            nxt, ok = self._follow(a.gray, b.gray, tracks[-1])
+            tracks.append(nxt)
+            alive.append(alive[-1] & ok)
+        # The furthest view has the most parallax; nearer ones are tried when its geometry
+        # is undetermined. At least one view in between checks the two ends' geometry.
+        for m in (k for k in range(len(views) - 1, 1, -1) if alive[k].sum() >= cfg.min_inliers):
+            found = self._multi_view(tracks[: m + 1], np.flatnonzero(alive[m]))
+            if found is not None:
+                break
+        else:
+            return None
+        w2c, X = found
+        # Scale: median depth 1 in the first view.
+        s = 1.0 / np.median(X[:, 2])
+        w2c[:, :3, 3] *= s
+        X = X * s
+        disparity = np.array([1.0 / np.median((X @ M[:3, :3].T + M[:3, 3])[:, 2]) for M in w2c])
+        return WarmupGeometry(w2c, disparity)
+
+    def _multi_view(self, tracks: list[np.ndarray], idx: np.ndarray):
+        """Poses [m, 4, 4] and triangulated corners of views whose corner positions are
+        ``tracks`` (each [n, 2]), from the corners ``idx``; None when undetermined.
+
+        The corners of a moving object can form the largest set that agrees with one
+        epipolar geometry of the two ends, so hypotheses from random halves of the corners
+        compete on how many corners they place in every view; the winner's corners then
+        re-estimate the geometry until all agree.
+        """
+        cfg = self.cfg
+        rng = np.random.default_rng(0)
+        best, best_score = None, 0
+        for h in range(cfg.hypotheses):
+            sub = idx if h == 0 else np.sort(rng.choice(idx, len(idx) // 2, replace=False))
+            geo = self._two_view_then_pnp([t[sub] for t in tracks])
+            if geo is None:
+                continue
+            agree = self._agreement(geo[0], [t[idx] for t in tracks])
+            if agree.sum() > best_score:
+                best, best_score = agree, int(agree.sum())
+        if best is None or best_score < 2 * cfg.min_inliers:
+            return None
+        idx = idx[best]
+        for _ in range(5):
+            geo = self._two_view_then_pnp([t[idx] for t in tracks])
+            if geo is None:
+                return None
+            w2c, X, inliers = geo
+            if inliers.all() or inliers.sum() < 2 * cfg.min_inliers:
+                break
+            idx = idx[inliers]
+        return w2c, X
+
+    def _agreement(self, w2c: np.ndarray, tracks: list[np.ndarray]) -> np.ndarray:
+        """Which corners [n] (positions ``tracks``, each [n, 2]), triangulated from the first
+        and last views, reproject within ``agree_px`` of their track in every view."""
+        X = self._triangulate_all(tracks[0], tracks[-1], w2c[-1])
+        ok = np.isfinite(X).all(1)
+        for M, p in zip(w2c, tracks):
+            z = X @ M[:3, :3].T + M[:3, 3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                proj = z[:, :2] / z[:, 2:] * np.diag(self.K)[:2] + self.K[:2, 2]
+                ok &= (z[:, 2] > 0) & (np.linalg.norm(proj - p, axis=1) < self.cfg.agree_px)
+        return ok
+
+    def _triangulate_all(self, p0: np.ndarray, p1: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """Points [n, 3] in camera 0 from pixels in camera 0 and in camera 1 (w2c M [4, 4])."""
+        P0 = self.K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+        Xh = cv2.triangulatePoints(P0, self.K @ M[:3], p0.T.astype(np.float64), p1.T.astype(np.float64))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (Xh[:3] / Xh[3]).T
+
+    def _two_view_then_pnp(self, tracks: list[np.ndarray]):
+        """Poses [m, 4, 4] of the views whose corner positions are ``tracks`` (each [n, 2],
+        same corners), the triangulated corners [n', 3] and which of the n corners every
+        view agreed with; None when undetermined."""
+        cfg = self.cfg
+        p0, pm = tracks[0], tracks[-1]
+        E, inl = cv2.findEssentialMat(p0, pm, self.K, cv2.RANSAC, 0.999, 1.0)
+        if E is None or E.shape != (3, 3) or inl is None or inl.sum() < cfg.min_inliers:
+            return None
+        _, R, t, inl2 = cv2.recoverPose(E, p0, pm, self.K, mask=inl.copy())
+        good = inl2.ravel() > 0
+        if good.sum() < cfg.min_inliers or good.sum() < cfg.min_inlier_ratio * len(p0):
+            return None
+        tri = self._triangulate(p0[good], pm[good], R, t.ravel())
+        if tri is None:
+            return None
+        X, keep = tri
+        used = np.flatnonzero(good)[keep]
+        agree = np.zeros(len(p0), bool)
+        agree[used] = True
+        w2c = np.tile(np.eye(4), (len(tracks), 1, 1))
+        w2c[-1, :3, :3], w2c[-1, :3, 3] = R, t.ravel()
+        for k in range(1, len(tracks) - 1):
+            pose = self._pnp(X, tracks[k][used])
+            if pose is None:
+                return None
+            w2c[k] = pose
+            z = X @ pose[:3, :3].T + pose[:3, 3]
+            proj = z[:, :2] / z[:, 2:] * np.diag(self.K)[:2] + self.K[:2, 2]
+            err = np.linalg.norm(proj - tracks[k][used], axis=1)
+            # The tracks' own noise sets the scale (LK is sub-pixel on sharp views).
+            agree[used] &= (z[:, 2] > 0) & (err < max(1.0, 3.0 * np.median(err)))
+        return w2c, X[agree[used]], agree
+
+    def _follow(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points [n, 2] of grey image a tracked into b, and which tracks passed both ways."""
+        lk = dict(winSize=(21, 21), maxLevel=self.cfg.levels,
+                  criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        p0 = pts.reshape(-1, 1, 2)
+        p1, ok1, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, **lk)
+        back, ok2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, **lk)
+        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+        return p1.reshape(-1, 2), (ok1.ravel() == 1) & (ok2.ravel() == 1) & (fb < self.cfg.fb_px)
+
+    def _triangulate(self, p0, p1, R, t):
+        """Points [n, 3] in camera 0 (x_1 = R x_0 + t) with the keep mask, or None when the
+        parallax is too small."""
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = R, t
+        X = self._triangulate_all(p0, p1, M)
+        z0, z1 = X[:, 2], (X @ R.T + t)[:, 2]
+        keep = (z0 > 0) & (z1 > 0)
+        if keep.sum() < self.cfg.min_inliers:
+            return None
+        c1 = -R.T @ t  # camera 1's centre in camera 0
+        r0, r1 = X[keep], X[keep] - c1
+        cos = (r0 * r1).sum(1) / (np.linalg.norm(r0, axis=1) * np.linalg.norm(r1, axis=1))
+        if np.degrees(np.median(np.arccos(np.clip(cos, -1, 1)))) < self.cfg.min_parallax_deg:
+            return None
+        return X[keep], keep
+
+    def _pnp(self, X: np.ndarray, p: np.ndarray) -> np.ndarray | None:
+        """World-to-camera [4, 4] of a view seeing points X [n, 3] at pixels p [n, 2]."""
+        cfg = self.cfg
         found, rvec, tvec, inl = cv2.solvePnPRansac(
-            X, pb[ok].astype(np.float64), self.K, None, iterationsCount=200,
+            X, p.astype(np.float64), self.K, None, iterationsCount=200,
             reprojectionError=cfg.ransac_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-        if not found or inl is None or len(inl) < max(cfg.min_inliers, cfg.min_inlier_ratio * ok.sum()):
+        if not found or inl is None or len(inl) < max(cfg.min_inliers, cfg.min_inlier_ratio * len(X)):
             return None
         inl = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(X[inl], pb[ok][inl].astype(np.float64), self.K, None, rvec, tvec)
-        return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], p[inl].astype(np.float64), self.K, None, rvec, tvec)
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        return M
