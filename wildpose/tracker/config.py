@@ -14,12 +14,16 @@ class TrackerConfig:
     behaves the same; iteration counts are lower because its flow targets do not need the
     learned operator's recurrent refinement."""
 
-    motion_thresh: float = 2.4
-    """Median flow from the last keyframe that makes a frame a keyframe candidate."""
+    motion_thresh: float = 1.5
+    """Mean flow from the last keyframe candidate that makes a frame a candidate. DROID-SLAM's
+    TUM value: the release's 3.0 (and the demo's 2.4) rely on the metric depth prior to
+    carry the scale across wide keyframe gaps; without it, hololens-000 went 0.82 -> 0.22 m
+    and KITTI 8.7 -> 1.3 m with 1.5 / 2.0 (BENCHMARKS.md)."""
     warmup: int = 8
     """Keyframes collected before the first BA."""
-    keyframe_thresh: float = 3.0
-    """Frame distance below which the second-newest keyframe is redundant and removed."""
+    keyframe_thresh: float = 2.0
+    """Frame distance below which the second-newest keyframe is redundant and removed
+    (DROID-SLAM's TUM value)."""
     window: int = 16
     """Keyframes in the sliding window of the frontend BA."""
     fixed_poses: int = 1
