@@ -87,3 +87,14 @@ def test_warmup_geometry_is_refused_under_pure_rotation():
                                speed_px=6, seed=4))
     loc = KeyframeLocator(seq.intrinsics)
     assert loc.initialize([loc.describe(seq.rgb[k]) for k in (0, 4, 8, 11)]) is None
+
+
+def test_median3x3_network_is_the_exact_median_filter():
+    from scipy.ndimage import median_filter
+
+    from wildpose.frontend.classical import _median3x3
+
+    rng = np.random.default_rng(0)
+    for x in (rng.random((4, 9, 13)), rng.integers(0, 3, (2, 7, 5)).astype(float), rng.random((1, 1, 1))):
+        ref = median_filter(x, size=(1, 3, 3), mode="nearest")
+        np.testing.assert_array_equal(_median3x3(torch.from_numpy(x)).numpy(), ref)

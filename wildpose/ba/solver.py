@@ -139,6 +139,13 @@ def bundle_adjust(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Ten
     return poses, disps
 
 
+def _sum_xy(x: Tensor, dim: int = -1) -> Tensor:
+    """Sum over the x/y residual axis (size 2) of ``x``: an explicit add of the two slices
+    is 2-3x faster on CPU than ``sum`` over a short strided axis, with the same result."""
+    a, b = x.unbind(dim)
+    return a + b
+
+
 def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, prior,
                        prior_mask, motion_only, cfg: BAConfig):
     n, h, w = disps.shape
@@ -201,8 +208,8 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
             return out.reshape((num_d, L - 1) + x.shape[1:]).sum(1)
 
         wJd = wt * Jd  # [E, 2hw, 1]
-        C = sum_per_frame((wJd * Jd).reshape(ne, hw, 2).sum(-1))
-        g = sum_per_frame((wJd * r).reshape(ne, hw, 2).sum(-1))
+        C = sum_per_frame(_sum_xy((wJd * Jd).reshape(ne, hw, 2)))
+        g = sum_per_frame(_sum_xy((wJd * r).reshape(ne, hw, 2)))
         C = C + eta[dframes].reshape(num_d, hw)
         if prior is not None:
             a = cfg.prior_weight * prior_mask[dframes].reshape(num_d, hw).to(dt)
@@ -213,7 +220,7 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
         # Pose-disparity coupling per disparity frame, laid out [D, hw, L, 6]: slot 0 is
         # the frame's own pose (summed over its out-edges), slot 1 + s the target pose of
         # its s-th out-edge.
-        Bj = (Jj * wJd).reshape(ne, hw, 2, 6).sum(2)  # [E, hw, 6]
+        Bj = _sum_xy((Jj * wJd).reshape(ne, hw, 2, 6), dim=2)  # [E, hw, 6]
         Bi = -torch.bmm(Bj, adj)
         # Slots of fixed poses keep their values: every product with them is dropped below.
         B = torch.zeros(num_d * L, hw, 6, dtype=dt, device=dev)

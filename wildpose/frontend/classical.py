@@ -231,11 +231,23 @@ class ResidualMotionMasker(MotionMasker):
         return -F.max_pool2d(-masks[:, None], 3, stride=1, padding=1)[:, 0]
 
 
+# Compare-exchange pairs of a 19-step median-of-9 network (Paeth; as in Devillard's
+# "opt_med9"): after them, element 4 holds the median.
+_MEDIAN9 = ((1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 3),
+            (5, 8), (4, 7), (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2))
+
+
 def _median3x3(x: Tensor) -> Tensor:
-    """3x3 median filter of [E, h, w] maps (edge pixels replicated)."""
-    e, h, w = x.shape
-    padded = F.pad(x[:, None], (1, 1, 1, 1), mode="replicate")
-    return F.unfold(padded, 3).reshape(e, 9, h, w).median(dim=1).values
+    """3x3 median filter of [E, h, w] maps (edge pixels replicated).
+
+    A min/max network over the nine shifted maps: ~10x faster on CPU than ``median`` over
+    an unfolded [E, 9, h, w] tensor, with the same result."""
+    h, w = x.shape[1:]
+    padded = F.pad(x[:, None], (1, 1, 1, 1), mode="replicate")[:, 0]
+    p = [padded[:, dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)]
+    for a, b in _MEDIAN9:
+        p[a], p[b] = torch.minimum(p[a], p[b]), torch.maximum(p[a], p[b])
+    return p[4]
 
 
 def _masked_median(x: Tensor, mask: Tensor) -> Tensor:
