@@ -55,6 +55,15 @@ def intrinsics_eighth(intrinsics: Tensor) -> Tensor:
     return torch.stack([fx / 8, fy / 8, (cx + 0.5) / 8 - 0.5, (cy + 0.5) / 8 - 0.5])
 
 
+def constant_velocity(pose_a: Tensor, pose_b: Tensor, frame_a: int, frame_b: int,
+                      frame_new: int) -> Tensor:
+    """Pose [7] (w2c) of frame ``frame_new`` continuing the motion from ``pose_a`` (at
+    ``frame_a``) to ``pose_b`` (at ``frame_b``) at constant velocity per frame."""
+    ratio = (frame_new - frame_b) / max(frame_b - frame_a, 1)
+    step = se3_log(se3_mul(pose_b, se3_inv(pose_a))) * ratio
+    return se3_mul(se3_exp(step), pose_b)
+
+
 def _to_tensor_image(image: np.ndarray) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255
 
@@ -195,9 +204,7 @@ class Tracker:
         if len(store) < 2:
             return store.poses[-1]
         f = store.frame_index
-        ratio = (frame_index - f[-1]) / max(f[-1] - f[-2], 1)
-        step = se3_log(se3_mul(store.poses[-1], se3_inv(store.poses[-2]))) * ratio
-        return se3_mul(se3_exp(step), store.poses[-1])
+        return constant_velocity(store.poses[-2], store.poses[-1], f[-2], f[-1], frame_index)
 
     def _initialize(self):
         n = len(self.store)
@@ -232,9 +239,7 @@ class Tracker:
         disps[:m] = torch.from_numpy(geo.disparity).to(disps.dtype)[:, None, None]
         f = store.frame_index
         for k in range(m, len(store)):  # beyond the corners' reach: constant velocity
-            ratio = (f[k] - f[k - 1]) / max(f[k - 1] - f[k - 2], 1)
-            step = se3_log(se3_mul(poses[k - 1], se3_inv(poses[k - 2]))) * ratio
-            poses[k] = se3_mul(se3_exp(step), poses[k - 1])
+            poses[k] = constant_velocity(poses[k - 2], poses[k - 1], f[k - 2], f[k - 1], f[k])
             disps[k] = disps[k - 1]
         store.poses, store.disps = poses, disps
         self.counts["warmup_from_corners"] = m
