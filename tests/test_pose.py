@@ -88,6 +88,23 @@ def test_bad_intrinsics_are_refused(tmp_path, capsys, intrinsics, message):
     assert not (tmp_path / "o").exists()
 
 
+def test_frontend_thresh_option_reaches_the_tracker(tmp_path, capsys):
+    import argparse
+
+    from wildpose.cli.pose import add_input_arguments, pose_config
+
+    ap = argparse.ArgumentParser()
+    add_input_arguments(ap)
+    assert pose_config(ap.parse_args(["v.mp4", "--frontend-thresh", "12"])).tracker.frontend_thresh == 12.0
+    assert pose_config(ap.parse_args(["v.mp4"])).tracker.frontend_thresh == PoseConfig().tracker.frontend_thresh
+    seq = generate(SceneConfig(height=96, width=128, frames=3, motion="linear", dynamic=0, seed=0))
+    write_tum(seq, tmp_path / "scene", video=False)
+    code = wp_pose([str(tmp_path / "scene"), "--intrinsics", *map(str, seq.intrinsics),
+                    "--frontend-thresh", "0", "--out", str(tmp_path / "o")])
+    assert code == 2 and "--frontend-thresh" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_missing_and_one_frame_inputs_are_refused(tmp_path, capsys):
     assert wp_pose([str(tmp_path / "nope.mp4"), "--intrinsics", "1", "1", "1", "1", "--out", str(tmp_path / "o")]) == 2
     assert "nope.mp4" in capsys.readouterr().err

@@ -39,6 +39,10 @@ def add_input_arguments(ap: argparse.ArgumentParser) -> None:
                     help="CPU threads for torch (0: torch's default)")
     ap.add_argument("--no-masks", action="store_true", help="do not weight BA by motion masks")
     ap.add_argument("--no-loop-closure", action="store_true")
+    ap.add_argument("--frontend-thresh", type=float, default=None, metavar="D",
+                    help="frame distance (1/8-res px) up to which a new keyframe gets edges to "
+                         "older ones (default 16; 12 measured better on forward-moving "
+                         "driving video, worse on handheld; BENCHMARKS.md)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -48,6 +52,10 @@ def pose_config(args) -> PoseConfig:
                      device=args.device, threads=args.threads or None)
     cfg.tracker.use_masks = not args.no_masks
     cfg.tracker.loop_closure = not args.no_loop_closure
+    if args.frontend_thresh is not None:
+        if not args.frontend_thresh > 0:
+            raise WildPoseError(f"--frontend-thresh must be positive, got {args.frontend_thresh}")
+        cfg.tracker.frontend_thresh = args.frontend_thresh
     return cfg
 
 
