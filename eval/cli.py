@@ -61,6 +61,9 @@ def _run(args) -> Path:
     from eval import runner
     from eval.metrics.depth import DepthEvalConfig
     from eval.protocols import protocol_for
+    from wildpose.runtime import tune_allocator
+
+    tune_allocator()
 
     protocol = protocol_for(args.dataset, args.command)
     out = args.out or Path(f"wp-eval-{protocol.name}-{args.command}")

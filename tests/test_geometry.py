@@ -160,12 +160,12 @@ def test_projection_jacobians_against_finite_differences(angle):
                                          ii[e:e + 1], jj[e:e + 1]).coords[0]
                     for e in range(len(ii))])
             num = num / (2 * eps)
-            worst = max(worst, _rel(J[..., k], num))
+            worst = max(worst, _rel(J[:, k].permute(0, 2, 3, 1), num))
     num = torch.stack([
         (projective_transform(poses, _bump(disps, int(ii[e]), eps), K, ii[e:e + 1], jj[e:e + 1]).coords[0]
          - projective_transform(poses, _bump(disps, int(ii[e]), -eps), K, ii[e:e + 1], jj[e:e + 1]).coords[0])
         / (2 * eps) for e in range(len(ii))])
-    worst = max(worst, _rel(proj.Jd, num))
+    worst = max(worst, _rel(proj.Jd.permute(0, 2, 3, 1), num))
     assert worst < 1e-6
 
 

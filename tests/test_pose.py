@@ -95,7 +95,7 @@ def test_frontend_thresh_option_reaches_the_tracker(tmp_path, capsys):
 
     ap = argparse.ArgumentParser()
     add_input_arguments(ap)
-    assert pose_config(ap.parse_args(["v.mp4", "--frontend-thresh", "12"])).tracker.frontend_thresh == 12.0
+    assert pose_config(ap.parse_args(["v.mp4", "--frontend-thresh", "24"])).tracker.frontend_thresh == 24.0
     assert pose_config(ap.parse_args(["v.mp4"])).tracker.frontend_thresh == PoseConfig().tracker.frontend_thresh
     seq = generate(SceneConfig(height=96, width=128, frames=3, motion="linear", dynamic=0, seed=0))
     write_tum(seq, tmp_path / "scene", video=False)

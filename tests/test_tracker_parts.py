@@ -98,3 +98,26 @@ def test_median3x3_network_is_the_exact_median_filter():
     for x in (rng.random((4, 9, 13)), rng.integers(0, 3, (2, 7, 5)).astype(float), rng.random((1, 1, 1))):
         ref = median_filter(x, size=(1, 3, 3), mode="nearest")
         np.testing.assert_array_equal(_median3x3(torch.from_numpy(x)).numpy(), ref)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 4])
+def test_frame_distance_is_the_mean_flow_in_eighth_res_pixels(stride):
+    # A fronto-parallel plane at depth 2 and a sideways step of 0.1: every pixel moves by
+    # fx * 0.1 / 2 (1/8-res px) under the full motion and under its translation alone.
+    from wildpose.geometry import se3_identity
+    from wildpose.tracker.edges import frame_distance
+
+    K = torch.tensor([40.0, 40.0, 31.5, 23.5])
+    poses = se3_identity(3)
+    poses[1, 0] = -0.1  # world-to-camera: the camera moved by +0.1 in x
+    poses[2, 2] = -0.5  # forward by 0.5: flow grows from the principal point outwards
+    disps = torch.full((3, 48, 64), 0.5)
+    d = frame_distance(poses, disps, K, torch.tensor([0]), torch.tensor([1]), stride=stride)
+    assert float(d) == pytest.approx(40 * 0.1 / 2, rel=1e-5)
+    # The forward step, against a dense per-pixel mean at full resolution.
+    v, u = torch.meshgrid(torch.arange(48.0), torch.arange(64.0), indexing="ij")
+    r = torch.hypot(u - 31.5, v - 23.5)
+    # 0 -> 2: depth 2 becomes 1.5; 2 -> 0 (its own disparity says depth 2): 2 becomes 2.5.
+    dense = 0.5 * (r * (2 / 1.5 - 1) + r * (1 - 2 / 2.5))
+    d = frame_distance(poses, disps, K, torch.tensor([0]), torch.tensor([2]), stride=stride)
+    assert float(d) == pytest.approx(float(dense.mean()), rel=0.03)

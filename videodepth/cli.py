@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from wildpose.errors import WildPoseError
+from wildpose.runtime import tune_allocator
 
 from .cvd import CVDConfig
 from .pipeline import DepthStageConfig, run_depth
@@ -59,6 +60,7 @@ def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="wp-depth: %(message)s")
+    tune_allocator()
     cfg = DepthStageConfig(cvd=CVDConfig(stage1_iters=args.cvd_iters[0],
                                          stage2_iters=args.cvd_iters[1], window=args.window),
                            mesh=args.mesh, mesh_formats=args.mesh_formats,

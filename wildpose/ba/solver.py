@@ -133,9 +133,11 @@ def bundle_adjust(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Ten
     ii, jj = ii.long(), jj.long()
     if prior is not None and prior_mask is None:
         prior_mask = prior > 0
+    order, groups = _edge_groups(ii, poses.shape[0])
+    ii, jj, targets, weights = ii[order], jj[order], targets[order], weights[order]
     for _ in range(cfg.iterations):
         poses, disps = _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii,
-                                          jj, t0, prior, prior_mask, motion_only, cfg)
+                                          jj, groups, t0, prior, prior_mask, motion_only, cfg)
     return poses, disps
 
 
@@ -146,8 +148,24 @@ def _sum_xy(x: Tensor, dim: int = -1) -> Tensor:
     return a + b
 
 
-def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, prior,
-                       prior_mask, motion_only, cfg: BAConfig):
+def _edge_groups(ii: Tensor, n: int) -> tuple[Tensor, list[tuple[Tensor, int, int]]]:
+    """Order of the edges ``ii`` [E] by (out-degree of the source frame, source frame), and
+    the groups of source frames with equal out-degree c as (frames [F], first edge, c): in
+    that order, each group's out-edges are the contiguous block of F * c edges from the
+    first, frame by frame, so its Schur terms are one batched product without padding."""
+    counts = torch.bincount(ii, minlength=n)
+    order = torch.argsort(counts[ii] * n + ii, stable=True)
+    groups, start = [], 0
+    for c in torch.unique(counts[counts > 0]).tolist():
+        frames = torch.nonzero(counts == c).flatten()
+        groups.append((frames, start, c))
+        start += frames.numel() * c
+    return order, groups
+
+
+def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, groups, t0,
+                       prior, prior_mask, motion_only, cfg: BAConfig):
+    """One damped Gauss-Newton step; edges come ordered as :func:`_edge_groups` says."""
     n, h, w = disps.shape
     hw = h * w
     ne = ii.shape[0]
@@ -169,15 +187,18 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
     wt = weights * proj.valid[..., None] * cfg.weight_scale
     if cfg.robust != "none":
         wt = wt * robust_weights(r, cfg.robust, cfg.robust_scale)
-    r, wt = r.reshape(ne, hw * 2, 1), wt.reshape(ne, hw * 2, 1)
-    Jj = proj.Jj.reshape(ne, hw * 2, 6)
-    Jd = proj.Jd.reshape(ne, hw * 2, 1)
+    # Channel-first [E, ., 2hw] (u rows, then v rows), as the Jacobians come: every product
+    # below is a contiguous row operation or a batched matmul reducing over pixels.
+    r = r.permute(0, 3, 1, 2).reshape(ne, 2 * hw, 1)
+    wt = wt.permute(0, 3, 1, 2).reshape(ne, 1, 2 * hw)
+    Jj = proj.Jj.reshape(ne, 6, 2 * hw)
+    Jd = proj.Jd.reshape(ne, 1, 2 * hw)
     adj = proj.adj  # Ji = -Jj adj, so every i-block follows from the j-block per edge.
     adjT = adj.transpose(1, 2)
 
     wJj = Jj * wt
-    Hjj = wJj.transpose(1, 2) @ Jj  # [E, 6, 6]
-    vj = (wJj.transpose(1, 2) @ r)[..., 0]  # [E, 6]
+    Hjj = wJj @ Jj.transpose(1, 2)  # [E, 6, 6]
+    vj = (wJj @ r)[..., 0]  # [E, 6]
     Hij = -adjT @ Hjj
     Hii = -Hij @ adj
     vi = -(adjT @ vj[..., None])[..., 0]
@@ -190,55 +211,40 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
     vvec = [vi, vj]
 
     if not motion_only:
-        # Disparity variables: frames that are the source of an edge.
-        dframes, dvar = torch.unique(ii, return_inverse=True)
-        num_d = dframes.numel()
-        # Each edge gets a slot among its source frame's out-edges, so per-frame sums are
-        # dense writes plus a sum over slots (much faster than index_add on CPU).
-        order = torch.argsort(dvar, stable=True)
-        counts = torch.bincount(dvar, minlength=num_d)
-        starts = torch.cumsum(counts, 0) - counts
-        slot = torch.empty_like(dvar)
-        slot[order] = torch.arange(ne, device=dev) - starts[dvar[order]]
-        L = int(counts.max()) + 1
-
-        def sum_per_frame(x):  # [E, ...] -> [D, ...]
-            out = x.new_zeros((num_d * (L - 1),) + x.shape[1:])
-            out.index_copy_(0, dvar * (L - 1) + slot, x)
-            return out.reshape((num_d, L - 1) + x.shape[1:]).sum(1)
-
-        wJd = wt * Jd  # [E, 2hw, 1]
-        C = sum_per_frame(_sum_xy((wJd * Jd).reshape(ne, hw, 2)))
-        g = sum_per_frame(_sum_xy((wJd * r).reshape(ne, hw, 2)))
-        C = C + eta[dframes].reshape(num_d, hw)
-        if prior is not None:
-            a = cfg.prior_weight * prior_mask[dframes].reshape(num_d, hw).to(dt)
-            C = C + a
-            g = g + a * (prior[dframes] - disps[dframes]).reshape(num_d, hw)
-        Q = 1.0 / C
-
-        # Pose-disparity coupling per disparity frame, laid out [D, hw, L, 6]: slot 0 is
-        # the frame's own pose (summed over its out-edges), slot 1 + s the target pose of
-        # its s-th out-edge.
-        Bj = _sum_xy((Jj * wJd).reshape(ne, hw, 2, 6), dim=2)  # [E, hw, 6]
-        Bi = -torch.bmm(Bj, adj)
-        # Slots of fixed poses keep their values: every product with them is dropped below.
-        B = torch.zeros(num_d * L, hw, 6, dtype=dt, device=dev)
-        B.index_copy_(0, dvar * L + 1 + slot, Bj)
-        B[::L] = sum_per_frame(Bi)
-        bpose = torch.full((num_d, L), -1, dtype=torch.long, device=dev)
-        bpose[:, 0] = pvar[dframes]
-        bpose[dvar, slot + 1] = pvar[jj]
-        Bf = B.reshape(num_d, L, hw, 6).transpose(1, 2).reshape(num_d, hw, L * 6)
-
-        # Schur complement: subtract B Q B^T per disparity frame, all slot pairs at once.
-        S = (Bf * Q[..., None]).transpose(1, 2) @ Bf  # [D, 6L, 6L]
-        S = S.reshape(num_d, L, 6, L, 6).transpose(2, 3).reshape(-1, 6, 6)
-        rows.append(bpose[:, :, None].expand(-1, L, L).reshape(-1))
-        cols.append(bpose[:, None, :].expand(-1, L, L).reshape(-1))
-        blocks.append(-S)
-        vidx.append(bpose.reshape(-1))
-        vvec.append(-(Bf.transpose(1, 2) @ (Q * g)[..., None]).reshape(-1, 6))
+        wJd = wt * Jd  # [E, 1, 2hw]
+        Ce = _sum_xy((wJd * Jd).reshape(ne, 2, hw), dim=1)  # [E, hw]
+        ge = _sum_xy((wJd * r.reshape(ne, 1, 2 * hw)).reshape(ne, 2, hw), dim=1)
+        Bj = _sum_xy((wJj * Jd).reshape(ne, 6, 2, hw), dim=2)  # [E, 6, hw]
+        Bi = -adjT @ Bj
+        # Disparity variables are the frames that are the source of an edge, eliminated
+        # group by group (frames with equal out-degree, see _edge_groups).
+        eliminated = []
+        for frames, first, c in groups:
+            nf = frames.numel()
+            edges = slice(first, first + nf * c)
+            C = Ce[edges].reshape(nf, c, hw).sum(1) + eta[frames].reshape(nf, hw)
+            g = ge[edges].reshape(nf, c, hw).sum(1)
+            if prior is not None:
+                a = cfg.prior_weight * prior_mask[frames].reshape(nf, hw).to(dt)
+                C = C + a
+                g = g + a * (prior[frames] - disps[frames]).reshape(nf, hw)
+            Q = 1.0 / C
+            # Pose-disparity coupling [nf, (1 + c) * 6, hw]: slot 0 is the frame's own pose
+            # (summed over its out-edges), slot 1 + s the target pose of its s-th out-edge.
+            Bje = Bj[edges].reshape(nf, c, 6, hw)
+            Bie = Bi[edges].reshape(nf, c, 6, hw).sum(1, keepdim=True)
+            B = torch.cat([Bie, Bje], 1).reshape(nf, -1, hw)
+            bpose = torch.cat([pvar[frames][:, None], pvar[jj[edges]].reshape(nf, c)], 1)
+            # Schur complement: subtract B Q B^T per frame, all slot pairs at once. Slots
+            # of fixed poses (-1) are computed and dropped below.
+            S = (B * Q[:, None]) @ B.transpose(1, 2)
+            S = S.reshape(nf, c + 1, 6, c + 1, 6).transpose(2, 3).reshape(-1, 6, 6)
+            rows.append(bpose[:, :, None].expand(-1, c + 1, c + 1).reshape(-1))
+            cols.append(bpose[:, None, :].expand(-1, c + 1, c + 1).reshape(-1))
+            blocks.append(-S)
+            vidx.append(bpose.reshape(-1))
+            vvec.append(-(B @ (Q * g)[..., None]).reshape(-1, 6))
+            eliminated.append((frames, bpose, B, Q, g))
 
     rows, cols, blocks = torch.cat(rows), torch.cat(cols), torch.cat(blocks)
     vidx, vvec = torch.cat(vidx), torch.cat(vvec)
@@ -266,7 +272,11 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
         return new_poses, disps
 
     # Back-substitution: dz = Q (g - B^T dx) per disparity frame.
-    dxp = torch.cat([dx, dx.new_zeros(1, 6)])[bpose]  # [D, L, 6]; fixed poses -> zero
-    dz = Q * (g - (Bf @ dxp.reshape(num_d, L * 6, 1))[..., 0])
-    new_d = (disps[dframes] + dz.reshape(num_d, h, w)).clamp(min=cfg.min_disp)
-    return new_poses, disps.index_copy(0, dframes, new_d)
+    dxp = torch.cat([dx, dx.new_zeros(1, 6)])  # fixed poses (-1) -> zero
+    new_disps = disps
+    for frames, bpose, B, Q, g in eliminated:
+        dz = Q * (g - (dxp[bpose].reshape(len(frames), 1, -1) @ B)[:, 0])
+        new_d = (disps[frames] + dz.reshape(-1, h, w)).clamp(min=cfg.min_disp)
+        new_disps = new_disps.index_copy(0, frames, new_d)
+    return new_poses, new_disps
+

@@ -15,6 +15,7 @@ from pathlib import Path
 from ..errors import WildPoseError
 from ..io import open_source, parse_intrinsics
 from ..pipeline import PoseConfig, run_pose
+from ..runtime import tune_allocator
 
 
 def add_input_arguments(ap: argparse.ArgumentParser) -> None:
@@ -41,7 +42,7 @@ def add_input_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--no-loop-closure", action="store_true")
     ap.add_argument("--frontend-thresh", type=float, default=None, metavar="D",
                     help="frame distance (1/8-res px) up to which a new keyframe gets edges to "
-                         "older ones (default 16; 12 measured better on forward-moving "
+                         "older ones (default 32; 24 measured better on forward-moving "
                          "driving video, worse on handheld; BENCHMARKS.md)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -88,6 +89,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="wp-pose: %(message)s")
+    tune_allocator()
     if not args.input:
         ap.error("an input video or folder is required")
     try:

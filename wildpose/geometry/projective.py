@@ -19,8 +19,8 @@ from torch import Tensor
 
 from .lie import quat_to_matrix, se3_adjoint, se3_inv, se3_mul
 
-__all__ = ["pixel_grid", "backproject", "project", "Projection", "projective_transform",
-           "induced_flow"]
+__all__ = ["pixel_grid", "pixel_rays", "backproject", "project", "Projection",
+           "projective_transform", "induced_flow"]
 
 
 def pixel_grid(h: int, w: int, dtype=torch.float32, device=None) -> Tensor:
@@ -54,15 +54,28 @@ def project(points: Tensor, intrinsics: Tensor, eps: float = 1e-6) -> Tensor:
     return torch.stack([fx * points[..., 0] / z + cx, fy * points[..., 1] / z + cy], dim=-1)
 
 
+def pixel_rays(h: int, w: int, intrinsics: Tensor) -> Tensor:
+    """Normalised rays (x, y, 1) channel-first [B, 3, h*w] for intrinsics [4] (B = 1) or
+    [B, 4]: rotating them is one batched matmul, and every later per-pixel quantity is a
+    contiguous row."""
+    grid = pixel_grid(h, w, intrinsics.dtype, intrinsics.device).reshape(1, h * w, 2)
+    k = intrinsics.reshape(-1, 4, 1)
+    x = (grid[..., 0] - k[:, 2]) / k[:, 0]
+    y = (grid[..., 1] - k[:, 3]) / k[:, 1]
+    return torch.stack([x, y, torch.ones_like(x)], dim=1)
+
+
 class Projection(NamedTuple):
     """Result of :func:`projective_transform` for E edges on h x w maps.
 
     coords: [E, h, w, 2] pixel coordinates in frame j of the pixels of frame i.
     valid:  [E, h, w] bool, the point lies in front of camera j (see ``min_depth``).
-    Jj:     [E, h, w, 2, 6] d coords / d xi_j for the left perturbation of pose j.
-    Jd:     [E, h, w, 2] d coords / d disparity of the pixel in frame i.
+    Jj:     [E, 6, 2, h, w] d coords / d xi_j for the left perturbation of pose j: entry
+            [e, k, c] is the derivative of coordinate c (u, v) by component k of xi_j.
+            Channel-first, so BA reduces over pixels with contiguous batched products.
+    Jd:     [E, 2, h, w] d coords / d disparity of the pixel in frame i.
     adj:    [E, 6, 6] adjoint of G_ij = G_j G_i^-1. The Jacobian for pose i is
-            ``Ji = -Jj @ adj`` (property :attr:`Ji`); BA uses the identity blockwise instead
+            ``Ji = -Jj adj`` (property :attr:`Ji`); BA uses the identity blockwise instead
             of forming Ji per pixel.
     """
 
@@ -74,8 +87,8 @@ class Projection(NamedTuple):
 
     @property
     def Ji(self) -> Tensor:
-        """[E, h, w, 2, 6] d coords / d xi_i for the left perturbation of pose i."""
-        return -self.Jj @ self.adj[:, None, None]
+        """[E, 6, 2, h, w] d coords / d xi_i for the left perturbation of pose i."""
+        return -torch.einsum("emchw,emk->ekchw", self.Jj, self.adj)
 
 
 def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
@@ -98,33 +111,31 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
     e = ii.shape[0]
     h, w = disps.shape[-2:]
     Gij = se3_mul(poses[jj], se3_inv(poses[ii]))  # [E, 7]
-    K = intrinsics if intrinsics.dim() == 1 else intrinsics[ii]
-    X = backproject(disps[ii], K)  # [E, h, w, 4]
-    R = quat_to_matrix(Gij[:, 3:7])
-    # One batched matmul per edge rather than a 3x3 product per pixel.
-    Xj = torch.bmm(X[..., :3].reshape(e, h * w, 3), R.transpose(1, 2)).reshape(e, h, w, 3)
-    t = Gij[:, None, None, :3]  # [E, 1, 1, 3]
-    Xj = Xj + t * X[..., 3:4]
+    Ki = intrinsics if intrinsics.dim() == 1 else intrinsics[ii]
     Kj = intrinsics if intrinsics.dim() == 1 else intrinsics[jj]
-    coords = project(Xj, Kj)
-    valid = Xj[..., 2] > min_depth
+    d = disps[ii].reshape(e, 1, h * w)
+    R = quat_to_matrix(Gij[:, 3:7])
+    t = Gij[:, :3, None]  # [E, 3, 1]
+    Xj = R @ pixel_rays(h, w, Ki) + t * d  # [E, 3, hw]
+    fx, fy, cx, cy = [c.reshape(-1, 1) for c in Kj.unbind(-1)]
+    X, Y, Z = Xj.unbind(1)
+    valid = (Z > min_depth).reshape(e, h, w)
+    z = torch.where(Z.abs() < 1e-6, torch.full_like(Z, 1e-6), Z)
+    iz = 1.0 / z
+    x, y = X * iz, Y * iz
+    coords = torch.stack([fx * x + cx, fy * y + cy], dim=-1).reshape(e, h, w, 2)
     if not jacobians:
         return Projection(coords, valid)
 
-    fx, fy, _, _ = _split_intrinsics(Kj)
-    z = Xj[..., 2]
-    z = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
-    iz = 1.0 / z
-    x, y, dz = Xj[..., 0] * iz, Xj[..., 1] * iz, X[..., 3] * iz
+    dz = d[:, 0] * iz
     o = torch.zeros_like(x)
     fxx, fyy = fx * x, fy * y
-    # d coords / d xi_j for X_j <- exp(xi_j) X_j, xi = (rho, phi); rows u then v.
-    Jj = torch.stack([fx * dz, o, -fxx * dz, -fxx * y, fx + fxx * x, -fx * y,
-                      o, fy * dz, -fyy * dz, -fy - fyy * y, fyy * x, fy * x], dim=-1)
-    Jj = Jj.reshape(e, h, w, 2, 6)
-    tx, ty, tz = t[..., 0], t[..., 1], t[..., 2]
-    Jd = torch.stack([(fx * tx - fxx * tz) * iz, (fy * ty - fyy * tz) * iz], dim=-1)
-    return Projection(coords, valid, Jj, Jd, se3_adjoint(Gij))
+    # d coords / d xi_j for X_j <- exp(xi_j) X_j, xi = (rho, phi); per xi component (u, v).
+    Jj = torch.stack([fx * dz, o, o, fy * dz, -fxx * dz, -fyy * dz, -fxx * y, -fy - fyy * y,
+                      fx + fxx * x, fyy * x, -fx * y, fy * x], dim=1).reshape(e, 6, 2, h, w)
+    tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
+    Jd = torch.stack([(fx * tx - fxx * tz) * iz, (fy * ty - fyy * tz) * iz], dim=1)
+    return Projection(coords, valid, Jj, Jd.reshape(e, 2, h, w), se3_adjoint(Gij))
 
 
 def induced_flow(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,

@@ -1,4 +1,10 @@
-"""Tracker settings. Distances and thresholds are in 1/8-resolution pixels."""
+"""Tracker settings. Distances and thresholds are in 1/8-resolution pixels.
+
+Until the fifth session, :func:`~wildpose.tracker.edges.frame_distance` measured in units
+of two 1/8-res pixels (its subsampled grid's); the frame-distance thresholds below were
+doubled when that was fixed, so the tracker behaves as it was measured. In true units
+they are twice DROID-SLAM's TUM values (anchors.md), whose own spacing was never run here.
+"""
 
 from __future__ import annotations
 
@@ -21,9 +27,9 @@ class TrackerConfig:
     and KITTI 8.7 -> 1.3 m with 1.5 / 2.0 (BENCHMARKS.md)."""
     warmup: int = 8
     """Keyframes collected before the first BA."""
-    keyframe_thresh: float = 2.0
+    keyframe_thresh: float = 4.0
     """Frame distance below which the second-newest keyframe is redundant and removed
-    (DROID-SLAM's TUM value)."""
+    (DROID-SLAM's TUM value 2.0 as the old half-unit distance measured it)."""
     window: int = 16
     """Keyframes in the sliding window of the frontend BA."""
     fixed_poses: int = 1
@@ -31,7 +37,9 @@ class TrackerConfig:
     (DROID-SLAM fixes one; two would also fix the monocular scale, measured no better)."""
     radius: int = 2
     nms: int = 1
-    frontend_thresh: float = 16.0
+    frontend_thresh: float = 32.0
+    """Frame distance up to which a new keyframe gets proximity edges (the release's 16 in
+    the old half units; 24 measured better on KITTI, worse on hololens-000)."""
     max_factors: int = 24
     """Maximum number of new directed edges per new keyframe."""
     max_age: int = 25
@@ -46,13 +54,13 @@ class TrackerConfig:
     backend_iters: int = 2
     backend_radius: int = 1
     backend_nms: int = 5
-    backend_thresh: float = 25.0
+    backend_thresh: float = 50.0
     loop_closure: bool = True
     loop_every: int = 4
     """Loop detection every this many keyframes."""
     loop_min_gap: int = 20
     """Minimum keyframe-count gap between the ends of a loop edge."""
-    loop_thresh: float = 25.0
+    loop_thresh: float = 50.0
     loop_radius: int = 1
     loop_nms: int = 10
     loop_min_confidence: float = 0.35

@@ -5,49 +5,57 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..geometry.lie import se3_identity, se3_inv, se3_mul
-from ..geometry.projective import pixel_grid, projective_transform
+from ..geometry.lie import quat_to_matrix, se3_inv, se3_mul
+from ..geometry.projective import pixel_rays
 
 FAR = 1000.0
+MIN_DEPTH = 0.2
+"""Points whose depth in the target frame, relative to the source (projective_transform's
+``min_depth``), is below this do not count."""
 
 
 def frame_distance(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor, jj: Tensor,
-                   beta: float = 0.3, stride: int = 2, min_valid: float = 0.3) -> Tensor:
+                   beta: float = 0.3, stride: int = 4, min_valid: float = 0.3,
+                   chunk: int = 4096) -> Tensor:
     """DROID-SLAM's frame distance [E], bidirectional: the mean over pixels of
     ``beta * |flow(full pose)| + (1 - beta) * |flow(translation only)|`` in 1/8-res pixels,
     averaged over (i, j) and (j, i); ``FAR`` where too few pixels are valid.
 
-    poses [N, 7] w2c, disps [N, h, w], intrinsics [4] at 1/8 resolution; ``stride`` samples
-    every stride-th pixel for speed.
+    poses [N, 7] w2c, disps [N, h, w], intrinsics [4] at 1/8 resolution. The mean is taken
+    over every ``stride``-th pixel of every ``stride``-th row (the flow of a rigid motion
+    is smooth), and edges go ``chunk`` at a time, so the all-pairs distances of a global
+    graph stay cheap and bounded in memory.
     """
     if ii.numel() == 0:
         return torch.zeros(0, dtype=disps.dtype)
     d = disps[:, ::stride, ::stride]
-    K = intrinsics / stride
-    K = torch.stack([K[0], K[1], (intrinsics[2] + 0.5) / stride - 0.5, (intrinsics[3] + 0.5) / stride - 0.5])
-    src = torch.cat([ii, jj])
-    dst = torch.cat([jj, ii])
-    e = src.numel()
-    Gij = se3_mul(poses[dst], se3_inv(poses[src]))
-    Gt = Gij.clone()
-    Gt[:, 3:] = torch.tensor([0, 0, 0, 1], dtype=Gij.dtype)
-    ident = se3_identity(e, dtype=poses.dtype, device=poses.device)
-    # Pairs become (identity -> G_ij) problems on their own, so both motions share one call.
-    fake_poses = torch.cat([ident, Gij, Gt])
-    fake_disps = torch.cat([d[src], d[src], d[src]])
-    a = torch.arange(e)
-    proj = projective_transform(fake_poses, fake_disps, K, torch.cat([a, a]),
-                                torch.cat([a + e, a + 2 * e]))
-    grid = pixel_grid(d.shape[1], d.shape[2], d.dtype, d.device)
-    mag = (proj.coords - grid).norm(dim=-1)
-    valid = proj.valid.float()
-    full, trans = mag[:e], mag[e:]
-    both_valid = valid[:e] * valid[e:]
-    num = ((beta * full + (1 - beta) * trans) * both_valid).sum((1, 2))
-    cnt = both_valid.sum((1, 2))
-    dist = torch.where(cnt > min_valid * full[0].numel(), num / cnt.clamp(min=1), torch.full_like(num, FAR))
-    half = ii.numel()
-    return 0.5 * (dist[:half] + dist[half:])
+    n_px = d.shape[1] * d.shape[2]
+    # Rays of the sampled pixels at their own coordinates: all four intrinsics / stride.
+    rays = pixel_rays(d.shape[1], d.shape[2], intrinsics / stride)  # [1, 3, P]
+    fx, fy = float(intrinsics[0]), float(intrinsics[1])
+
+    def flow_norm(X):  # [E, 3, P] points in the target camera -> |flow|, valid
+        valid = X[:, 2] > MIN_DEPTH
+        z = torch.where(valid, X[:, 2], torch.ones_like(X[:, 2]))
+        du = fx * (X[:, 0] / z - rays[:, 0])
+        dv = fy * (X[:, 1] / z - rays[:, 1])
+        return torch.sqrt(du * du + dv * dv), valid
+
+    out = []
+    for s in range(0, ii.numel(), chunk):
+        src = torch.cat([ii[s:s + chunk], jj[s:s + chunk]])
+        dst = torch.cat([jj[s:s + chunk], ii[s:s + chunk]])
+        Gij = se3_mul(poses[dst], se3_inv(poses[src]))
+        td = Gij[:, :3, None] * d[src].reshape(-1, 1, n_px)
+        full, valid_f = flow_norm(quat_to_matrix(Gij[:, 3:]) @ rays + td)
+        trans, valid_t = flow_norm(rays + td)
+        both = (valid_f & valid_t).to(d.dtype)
+        num = ((beta * full + (1 - beta) * trans) * both).sum(1)
+        cnt = both.sum(1)
+        dist = torch.where(cnt > min_valid * n_px, num / cnt.clamp(min=1), torch.full_like(num, FAR))
+        half = dist.numel() // 2
+        out.append(0.5 * (dist[:half] + dist[half:]))
+    return torch.cat(out)
 
 
 def proximity_edges(poses: Tensor, disps: Tensor, intrinsics: Tensor, new: range,

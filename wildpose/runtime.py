@@ -1,0 +1,29 @@
+"""Process-wide settings that the command-line tools apply before any heavy work."""
+
+from __future__ import annotations
+
+import ctypes
+import platform
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def tune_allocator() -> bool:
+    """Let glibc's malloc keep freed large blocks for reuse instead of unmapping them.
+
+    Every BA step and flow update allocates and frees tensors of several MB. Above the
+    default mmap threshold each of them is a fresh mapping whose pages fault in
+    zero-filled on first touch, which costs more than the arithmetic: a window BA step on
+    hololens-000 went 64 -> 45 ms with this (BENCHMARKS.md). The price is that the
+    process's resident memory stays near its peak. Returns False, changing nothing, where
+    the C library is not glibc.
+    """
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    # 1 GiB: no tensor of ours reaches it; the trim threshold keeps the freed top of the
+    # heap mapped as well.
+    return bool(mallopt(_M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
