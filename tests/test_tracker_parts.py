@@ -37,6 +37,35 @@ def test_keyframe_locator_refuses_unrelated_views():
     assert loc.locate(loc.describe(a.rgb[0]), _gt_disparity(a, 0), loc.describe(b.rgb[1])) is None
 
 
+def test_relocate_recognises_a_revisit_that_tracking_cannot_follow(shared_data):
+    # hololens-000 returns to the view of frame 248 at frame 356 (0.5 m and 14 degrees
+    # away); frames 300 and 200 see different parts of the room.
+    import cv2
+
+    root = shared_data / "hololens-000"
+    files = sorted((root / "rgb").iterdir())
+    gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
+    K = np.loadtxt(root / "K.txt")
+    loc = KeyframeLocator((K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+
+    def view(k):
+        return loc.describe(cv2.cvtColor(cv2.imread(str(files[k]))[:, :536], cv2.COLOR_BGR2RGB))
+
+    def disparity(k):
+        depth = cv2.imread(str(root / "depth" / (files[k].stem + ".png")), -1)[:, :536] / 1000.0
+        inv = torch.from_numpy(np.where(depth > 0, 1 / np.maximum(depth, 1e-3), 0)).float()[None, None]
+        return (F.avg_pool2d(inv, 8) / F.avg_pool2d((inv > 0).float(), 8).clamp(min=1e-6))[0, 0].numpy()
+
+    a, b = view(248), view(356)
+    assert loc.locate(a, disparity(248), b) is None
+    R, t = loc.relocate(a.keypoints, disparity(248), b.keypoints)
+    G = np.linalg.inv(gt[356]) @ gt[248]
+    err = np.degrees(np.linalg.norm(Rotation.from_matrix(R.T @ G[:3, :3]).as_rotvec()))
+    assert err < 1.5
+    assert np.linalg.norm(t - G[:3, 3]) < 0.15 * np.linalg.norm(G[:3, 3])
+    assert loc.relocate(view(200).keypoints, disparity(200), view(300).keypoints) is None
+
+
 def test_motion_mask_keeps_the_moving_region_and_ba_drops_its_border():
     from wildpose.frontend.base import EdgeUpdate
     from wildpose.frontend.classical import ResidualMotionMasker
@@ -121,3 +150,34 @@ def test_frame_distance_is_the_mean_flow_in_eighth_res_pixels(stride):
     dense = 0.5 * (r * (2 / 1.5 - 1) + r * (1 - 2 / 2.5))
     d = frame_distance(poses, disps, K, torch.tensor([0]), torch.tensor([2]), stride=stride)
     assert float(d) == pytest.approx(float(dense.mean()), rel=0.03)
+
+
+def test_anchored_flow_outlasts_a_refresh_from_drifted_geometry():
+    # Frame j is frame i shifted 16 px right (2 cells at 1/8). Both edges start from the
+    # true flow; then the geometry "drifts" far off, past the image's edge. The ordinary
+    # edge follows it (its flow is recomputed from there and loses confidence); the
+    # anchored one keeps the correspondences found from the good start.
+    from wildpose.frontend.classical import DISFlowOperator
+    from wildpose.geometry import pixel_grid
+
+    g = torch.Generator().manual_seed(0)
+    tex = F.interpolate(torch.rand(1, 3, 40, 56, generator=g), size=(160, 224), mode="bicubic",
+                        align_corners=False).clamp(0, 1)[0]
+    img_i, img_j = tex[:, :, 16:208], tex[:, :, 0:192]  # j sees i's content 16 px right
+    op = DISFlowOperator()
+    fi = {k: torch.stack([v, v]) for k, v in op.encode(img_i).items()}
+    fj = {k: torch.stack([v, v]) for k, v in op.encode(img_j).items()}
+    fi["frame_index"], fj["frame_index"] = torch.tensor([0, 2]), torch.tensor([1, 3])
+    grid = pixel_grid(20, 24)
+    good = (grid + torch.tensor([2.0, 0.0])).expand(2, -1, -1, -1)
+    valid = torch.ones(2, 20, 24, dtype=torch.bool)
+    upd, state = op.update(fi, fj, op.init_edges(fi, fj), good, valid)
+    inside = slice(2, 18), slice(2, 20)
+    err = (upd.target - good)[:, inside[0], inside[1]].norm(dim=-1).median()
+    assert float(err) < 0.1 and float(upd.weight.mean()) > 0.3
+    state = op.anchor(state, torch.tensor([False, True]))
+    drifted = good + torch.tensor([30.0, 4.0])
+    after, _ = op.update(fi, fj, state, drifted, valid)
+    assert float(after.weight[0].mean()) < 0.5 * float(upd.weight[0].mean())
+    assert torch.equal(after.target[1], upd.target[1])
+    assert torch.equal(after.weight[1], upd.weight[1])

@@ -61,6 +61,13 @@ class UpdateOperator(ABC):
         """One refinement given the induced coordinates [E, h, w, 2] and their validity
         [E, h, w]; returns the update and the new per-edge state."""
 
+    def anchor(self, state: Features, which: Tensor) -> Features:
+        """Mark the edges where ``which`` [E] (bool) holds as started from verified geometry
+        (a revisit placed by keypoints): later updates from the tracker's current, possibly
+        drifted, geometry must not trade their correspondences for worse ones. Nothing to
+        do by default (a recurrent operator refines from its own state)."""
+        return state
+
 
 class MotionMasker(ABC):
     """Per-edge motion mask M_ij [E, h, w] in [0, 1], 1 = static for the pair (i, j)."""

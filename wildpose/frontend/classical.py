@@ -46,6 +46,11 @@ class DISConfig:
     refresh_px: float = 1.5
     """Recompute an edge's flow when the induced coordinates moved this far (1/8 px, mean)
     from those its flow was initialised with."""
+    anchored_keep: float = 0.9
+    """On an anchored edge (:meth:`DISFlowOperator.anchor`), a recomputed flow replaces the
+    current one only if its mean confidence reaches this fraction of the current one's.
+    (For all edges, this made KITTI 0.73 -> 1.49 m at 0.9 and 13 m at 0.3: ordinary
+    refreshes must follow the geometry.)"""
     damping: float = 1e-3
     """Constant disparity damping eta."""
     workers: int = 2
@@ -109,7 +114,11 @@ class DISFlowOperator(UpdateOperator):
         p = self._pool
         empty = torch.zeros(e, hg // p, wg // p, 2)
         return {"target": empty, "weight": empty.clone(), "init": empty.clone(),
-                "computed": torch.zeros(e, dtype=torch.bool)}
+                "computed": torch.zeros(e, dtype=torch.bool),
+                "anchored": torch.zeros(e, dtype=torch.bool)}
+
+    def anchor(self, state: Features, which: Tensor) -> Features:
+        return {**state, "anchored": state["anchored"] | which}
 
     def update(self, frames_i: Features, frames_j: Features, state: Features, coords: Tensor,
                valid: Tensor) -> tuple[EdgeUpdate, Features]:
@@ -147,8 +156,12 @@ class DISFlowOperator(UpdateOperator):
 
         def store(e, fwd, conf):
             p = self._pool
-            f8 = F.avg_pool2d(torch.from_numpy(fwd).permute(2, 0, 1)[None], p)[0].permute(1, 2, 0) / p
             c8 = F.avg_pool2d(torch.from_numpy(conf)[None, None], p)[0, 0]
+            if state["anchored"][e] and float(c8.mean()) < self.cfg.anchored_keep * float(
+                    state["weight"][e, ..., 0].mean()):
+                state["init"][e] = coords8[e]  # tried from here: next when it moves again
+                return
+            f8 = F.avg_pool2d(torch.from_numpy(fwd).permute(2, 0, 1)[None], p)[0].permute(1, 2, 0) / p
             state["target"][e] = grid8 + f8
             state["weight"][e] = c8[..., None].expand(h, w, 2)
             state["init"][e] = coords8[e]

@@ -64,8 +64,12 @@ class TrackerConfig:
     loop_radius: int = 1
     loop_nms: int = 10
     loop_min_confidence: float = 0.35
-    """A loop edge is kept only if its mean flow confidence reaches this."""
-    loop_iters: int = 2
+    """A loop edge is kept only if its mean flow confidence reaches this, both ways."""
+    loop_min_confidence_relocated: float = 0.05
+    """The same for a pair whose keypoints placed its active end (the PnP inliers are the
+    evidence): on hololens-000 the true revisits, 8-38 degrees and 0.2-0.8 m apart, score
+    0.03-0.3 (ordinary edges 4 frames apart: 0.13); all nine relocated pairs of a run were
+    true revisits."""
     final_iters: tuple[int, int] = (7, 12)
     """Final global BA: two rounds (edges rebuilt in between), prior off."""
     filler_iters: int = 4

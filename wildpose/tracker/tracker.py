@@ -112,6 +112,7 @@ class Tracker:
         self.filter = MotionFilter(self.cfg.motion_thresh)
         self.locator = KeyframeLocator(intrinsics, self.cfg.two_view) if self.cfg.two_view else None
         self._newest_view = None  # the newest keyframe's corners (a TwoView)
+        self._keypoints = {}  # input frame index -> Keypoints of each keyframe, for revisits
         self._warmup_views = []  # the warm-up keyframes' corners
         self.initialized = False
         self.frames: list[tuple[int, float]] = []
@@ -159,8 +160,8 @@ class Tracker:
                         "the identity")
         else:
             first, second = self.cfg.final_iters
-            self._global_ba(first, use_prior=False)
-            self._global_ba(second, use_prior=False)
+            self._global_ba(first, use_prior=False, with_loops=True)
+            self._global_ba(second, use_prior=False, with_loops=True)
         with self._timer("filler"):
             filled = fill_trajectory(self, frames_again, static)
         return self._result(*filled)
@@ -187,6 +188,8 @@ class Tracker:
         self._newest_view = view
         if not self.initialized and view is not None:
             self._warmup_views.append(view)
+        if view is not None and view.keypoints is not None:
+            self._keypoints[int(frame_index)] = view.keypoints
         self.store.append(frame_index, timestamp, feats, pose=pose, disp=disp, prior=prior)
         self.counts["keyframes_added"] += 1
 
@@ -269,6 +272,7 @@ class Tracker:
                                torch.tensor([t - 2]), torch.tensor([t - 1]), cfg.beta)
             if float(d) < cfg.keyframe_thresh:
                 self.graph.remove_keyframe(t - 1)
+                self._keypoints.pop(self.store.frame_index[t - 1], None)
                 self.store.remove(t - 1)
                 self.counts["keyframes_removed"] += 1
                 return
@@ -364,7 +368,8 @@ class Tracker:
 
     def _close_loops(self):
         """Edges between active and past keyframes that the current estimate says overlap
-        and the flow confirms; optimised on their own graph with the past held fixed."""
+        (or their keypoints recognise) and the flow confirms; they join the final global BA
+        (see :meth:`_global_ba`)."""
         cfg = self.cfg
         n = len(self.store)
         lo = max(0, n - cfg.window)
@@ -391,13 +396,21 @@ class Tracker:
             op, mk = self._edge_states(pairs)
             li = torch.tensor([p[0] for p in pairs])
             lj = torch.tensor([p[1] for p in pairs])
-            # One update gives the flows; keep pairs whose flow is confident both ways.
-            proj = projective_transform(self.store.poses, self.store.disps, self.K8, li, lj)
+            # One update gives the flows, started from where the keypoints say the active
+            # end is (the drifted poses put it too far off for dense flow to recover);
+            # keep pairs whose flow is confident both ways.
+            coords, valid, relocated = self._loop_start(chosen)
             upd, op = self.operator.update(self.store.edge_features(li), self.store.edge_features(lj),
-                                           op, proj.coords, proj.valid)
-            self._remember(li, lj, op, mk)
+                                           op, coords, valid)
             conf = upd.weight.mean((1, 2, 3)).reshape(-1, 2).min(-1).values
-            good = [chosen[k] for k in range(len(chosen)) if float(conf[k]) >= cfg.loop_min_confidence]
+            need = [cfg.loop_min_confidence_relocated if r else cfg.loop_min_confidence
+                    for r in relocated]
+            accept = [float(conf[k]) >= need[k] for k in range(len(chosen))]
+            # Flows found from a keypoint placement must outlast the drifted poses.
+            op = self.operator.anchor(op, torch.tensor([a and r for a, r in zip(accept, relocated)
+                                                        for _ in range(2)]))
+            self._remember(li, lj, op, mk)
+            good = [c for c, a in zip(chosen, accept) if a]
             if not good:
                 return
             for i, j in good:
@@ -405,12 +418,32 @@ class Tracker:
                 self.loop_pairs.add((fidx[j], fidx[i]))
             self.counts["loop_edges"] += 2 * len(good)
             self.counts["loop_closures"] += 1
-            lpairs = [p for c in good for p in (c, c[::-1])]
-            window = [(i, j) for i, j in zip(self.graph.ii.tolist(), self.graph.jj.tolist())
-                      if min(i, j) >= lo]
-            # The past ends of the loop edges lie before t0: held fixed, they pull the window.
-            self._optimise_pairs(lpairs + window, cfg.loop_iters, t0=lo, ba=cfg.backend_ba,
-                                 use_prior=True)
+
+    def _loop_start(self, chosen: list[tuple[int, int]]) -> tuple[Tensor, Tensor, list[bool]]:
+        """Induced coordinates [2C, h, w, 2] and validity of the edges (i, j), (j, i) of each
+        loop pair (active i, past j), with i placed by :meth:`KeyframeLocator.relocate`
+        against j where its keypoints match, else at its current pose; and whether it was."""
+        store, fidx = self.store, self.store.frame_index
+        coords, valid, relocated = [], [], []
+        for i, j in chosen:
+            poses = store.poses
+            kp_i, kp_j = self._keypoints.get(fidx[i]), self._keypoints.get(fidx[j])
+            rel = None
+            if self.locator is not None and kp_i is not None and kp_j is not None:
+                with self._timer("relocate"):
+                    rel = self.locator.relocate(kp_j, store.disps[j].numpy(), kp_i)
+            if rel is not None:
+                M = torch.eye(4, dtype=torch.float64)
+                M[:3, :3], M[:3, 3] = torch.from_numpy(rel[0]), torch.from_numpy(rel[1])
+                placed = se3_mul(se3_from_matrix(M).to(poses.dtype), poses[j])
+                poses = poses.index_copy(0, torch.tensor([i]), placed[None])
+                self.counts["loop_relocated"] = self.counts.get("loop_relocated", 0) + 1
+            proj = projective_transform(poses, store.disps, self.K8, torch.tensor([i, j]),
+                                        torch.tensor([j, i]))
+            coords.append(proj.coords)
+            valid.append(proj.valid)
+            relocated.append(rel is not None)
+        return torch.cat(coords), torch.cat(valid), relocated
 
     def _optimise_pairs(self, pairs, iters, t0, ba, use_prior):
         """Rounds over an ad-hoc graph of position pairs; poses before t0 are fixed."""
@@ -424,7 +457,13 @@ class Tracker:
         self._remember(ii, jj, op, mk)
         return ii, jj, masks
 
-    def _global_ba(self, iters: int, use_prior: bool):
+    def _global_ba(self, iters: int, use_prior: bool, with_loops: bool = False):
+        """BA over all keyframes: proximity edges, the frontend's edges and, in the final
+        one (``with_loops``), the loop edges. Measured on hololens-000 (one run each, the
+        same frontend): loop edges in the final global BA only, ATE 0.40 -> 0.30 m; also in
+        the periodic ones, 0.48 m; with a global BA right after each closure, 0.71 m. Their
+        flows are weak (confidence 0.05-0.3) and their corrections large, which the
+        frontend's few rounds per global BA do not absorb."""
         cfg = self.cfg
         n = len(self.store)
         if n < 2:
@@ -434,7 +473,8 @@ class Tracker:
                                     cfg.backend_radius, cfg.backend_nms, cfg.backend_thresh,
                                     cfg.beta, 10 * n, set())
             pos = {f: k for k, f in enumerate(self.store.frame_index)}
-            pairs += [(pos[a], pos[b]) for a, b in self.loop_pairs if a in pos and b in pos]
+            if with_loops:
+                pairs += [(pos[a], pos[b]) for a, b in self.loop_pairs if a in pos and b in pos]
             pairs += list(self._existing())
             self.global_edges = self._optimise_pairs(pairs, iters, t0=1, ba=cfg.backend_ba,
                                                      use_prior=use_prior)

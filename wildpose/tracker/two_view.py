@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["TwoViewConfig", "TwoView", "KeyframeLocator", "WarmupGeometry"]
+__all__ = ["TwoViewConfig", "TwoView", "Keypoints", "KeyframeLocator", "WarmupGeometry"]
 
 
 @dataclass
@@ -50,6 +50,14 @@ class TwoViewConfig:
     min_parallax_deg: float = 1.0
     """Median triangulation angle below which the warm-up's two-view geometry is
     undetermined (mostly rotation): the warm-up then starts from constant velocity."""
+    loop_keypoints: int = 1500
+    """ORB keypoints per keyframe for recognising revisits (0: loop edges start from the
+    current poses alone)."""
+    loop_ratio: float = 0.8
+    """Lowe's ratio test on the ORB matches of a revisit."""
+    loop_min_inliers: int = 40
+    """PnP inliers that confirm a revisit. On hololens-000, ORB matches between the true
+    revisit 356 / 246-248 give 52-117 fundamental-matrix inliers, unrelated views at most 15."""
 
 
 @dataclass
@@ -67,11 +75,22 @@ class WarmupGeometry:
 
 
 @dataclass
+class Keypoints:
+    """ORB keypoints [m, 2] (x, y, working resolution) and their descriptors [m, 32] uint8."""
+
+    points: np.ndarray
+    descriptors: np.ndarray
+
+
+@dataclass
 class TwoView:
-    """One frame for sparse placement: grey image [H, W] uint8 and its corners [n, 2] (x, y)."""
+    """One frame for sparse placement: grey image [H, W] uint8, its corners [n, 2] (x, y)
+    for tracking, and its ORB keypoints for recognising it after a long gap (None when
+    switched off)."""
 
     gray: np.ndarray
     corners: np.ndarray
+    keypoints: Keypoints | None = None
 
 
 class KeyframeLocator:
@@ -85,13 +104,22 @@ class KeyframeLocator:
         self.cfg = config or TwoViewConfig()
         fx, fy, cx, cy = (float(v) for v in intrinsics)
         self.K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+        n = self.cfg.loop_keypoints
+        self._orb = cv2.ORB_create(n) if n > 0 else None
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
 
     def describe(self, image: np.ndarray) -> TwoView:
         """A working-resolution RGB uint8 frame [H, W, 3], ready to be either end."""
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         c = cv2.goodFeaturesToTrack(gray, self.cfg.corners, self.cfg.corner_quality,
                                     self.cfg.min_distance)
-        return TwoView(gray, np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2))
+        keypoints = None
+        if self._orb is not None:
+            kp, desc = self._orb.detectAndCompute(gray, None)
+            if desc is not None:
+                keypoints = Keypoints(np.float32([k.pt for k in kp]).reshape(-1, 2), desc)
+        return TwoView(gray, np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2),
+                       keypoints)
 
     def _track(self, a: TwoView, b: TwoView) -> tuple[np.ndarray, np.ndarray]:
         """Corners of a [n, 2] and where they are in b [n, 2], for the tracks that pass both ways."""
@@ -109,20 +137,38 @@ class KeyframeLocator:
         if len(a.corners) < cfg.min_inliers:
             return None
         pa, pb = self._track(a, b)
-        if len(pa) < cfg.min_inliers:
+        return self._lift_and_pnp(pa, disp_a, pb, cfg.min_inliers)
+
+    def relocate(self, a: Keypoints, disp_a: np.ndarray, b: Keypoints) -> tuple[np.ndarray, np.ndarray] | None:
+        """Like :meth:`locate`, for views far apart in time (a revisit): ORB matches with
+        the ratio test instead of tracks, at least ``loop_min_inliers`` PnP inliers."""
+        cfg = self.cfg
+        if min(len(a.points), len(b.points)) < cfg.loop_min_inliers:
             return None
-        # Bilinear disparity at the corners (1/8-res pixel centres at integer coordinates).
+        good = [m[0] for m in self._matcher.knnMatch(a.descriptors, b.descriptors, k=2)
+                if len(m) == 2 and m[0].distance < cfg.loop_ratio * m[1].distance]
+        if len(good) < cfg.loop_min_inliers:
+            return None
+        pa = a.points[[m.queryIdx for m in good]]
+        pb = b.points[[m.trainIdx for m in good]]
+        return self._lift_and_pnp(pa, disp_a, pb, cfg.loop_min_inliers)
+
+    def _lift_and_pnp(self, pa, disp_a, pb, min_inliers):
+        """Pose of b from pixels pa [n, 2] of a (lifted with ``disp_a``) seen at pb [n, 2]."""
+        if len(pa) < min_inliers:
+            return None
+        # Bilinear disparity at the points (1/8-res pixel centres at integer coordinates).
         h, w = disp_a.shape
         q = (pa + 0.5) / 8 - 0.5
         d = cv2.remap(disp_a.astype(np.float32), q[:, 0].reshape(1, -1).astype(np.float32),
                       q[:, 1].reshape(1, -1).astype(np.float32), cv2.INTER_LINEAR,
                       borderMode=cv2.BORDER_REPLICATE).ravel()
         ok = d > 1e-6
-        if ok.sum() < cfg.min_inliers:
+        if ok.sum() < min_inliers:
             return None
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         rays = np.stack([(pa[ok, 0] - cx) / fx, (pa[ok, 1] - cy) / fy, np.ones(int(ok.sum()))], 1)
-        pose = self._pnp(rays / d[ok, None], pb[ok])
+        pose = self._pnp(rays / d[ok, None], pb[ok], min_inliers)
         return None if pose is None else (pose[:3, :3], pose[:3, 3])
 
     def initialize(self, views: list[TwoView]) -> WarmupGeometry | None:
@@ -273,13 +319,14 @@ class KeyframeLocator:
             return None
         return X[keep], keep
 
-    def _pnp(self, X: np.ndarray, p: np.ndarray) -> np.ndarray | None:
+    def _pnp(self, X: np.ndarray, p: np.ndarray, min_inliers: int | None = None) -> np.ndarray | None:
         """World-to-camera [4, 4] of a view seeing points X [n, 3] at pixels p [n, 2]."""
         cfg = self.cfg
+        min_inliers = cfg.min_inliers if min_inliers is None else min_inliers
         found, rvec, tvec, inl = cv2.solvePnPRansac(
             X, p.astype(np.float64), self.K, None, iterationsCount=200,
             reprojectionError=cfg.ransac_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-        if not found or inl is None or len(inl) < max(cfg.min_inliers, cfg.min_inlier_ratio * len(X)):
+        if not found or inl is None or len(inl) < max(min_inliers, cfg.min_inlier_ratio * len(X)):
             return None
         inl = inl.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(X[inl], p[inl].astype(np.float64), self.K, None, rvec, tvec)
