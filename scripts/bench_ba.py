@@ -21,6 +21,7 @@ import torch
 from wildpose.ba import BAConfig, bundle_adjust
 from wildpose.ba.problems import make_problem
 from wildpose.geometry import projective_transform, se3_exp, se3_mul
+from wildpose.runtime import tune_allocator
 
 
 def time_iterations(pb, cfg, repeats, dtype=torch.float32):
@@ -104,10 +105,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
+    ap.add_argument("--default-allocator", action="store_true",
+                    help="leave glibc's malloc as it is (the command-line tools tune it)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    tuned = not args.default_allocator and tune_allocator()
 
-    out = {"threads": args.threads, "dtype": "float32"}
+    out = {"threads": args.threads, "dtype": "float32", "allocator_tuned": tuned}
     window = make_problem(25, 150, h=48, w=64, seed=0, dtype=torch.float32, max_gap=6)
     out["window_iter_ms"] = time_iterations(window, BAConfig(iterations=1, solver="dense"), 10)
     small = make_problem(8, 24, h=48, w=64, seed=1, dtype=torch.float32)
