@@ -11,4 +11,4 @@ if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then
 fi
 # The CPU build of torch first, so that no requirement below pulls a CUDA build.
 $PY -c "import torch" 2>/dev/null || $PY -m pip install -q torch==2.13.0
-$PY -m pip install -q -e ".[dev,mesh]"
+$PY -m pip install -q -e ".[dev,mesh,exr]"

@@ -156,6 +156,38 @@ def test_cli_runs_the_depth_stage_alone(done, tmp_path, capsys):
     assert "pose folder not found" in capsys.readouterr().err
 
 
+def test_exr_export_holds_the_float_depth(done):
+    pytest.importorskip("OpenEXR")
+    from videodepth.cli import main
+    from videodepth.export import read_depth_exr
+
+    folder, *_ = done
+    assert main(["--pose-dir", str(folder), "--overwrite", "--cvd-iters", "5", "5", "--quiet",
+                 "--export", "exr", "--no-preview"]) == 0
+    depth = np.load(folder / "depth.npz")["depth"]
+    files = sorted((folder / "depth_exr").glob("*.exr"))
+    assert len(files) == len(depth) and [f.stem for f in files] == sorted(
+        p.stem for p in (folder / "depth").glob("*.png"))
+    np.testing.assert_array_equal(read_depth_exr(files[1]), depth[1])
+
+
+def test_exr_export_without_the_package_is_refused_before_any_work(monkeypatch):
+    import builtins
+
+    from wildpose.errors import MissingPackageError
+
+    real_import = builtins.__import__
+
+    def no_openexr(name, *a, **k):
+        if name == "OpenEXR":
+            raise ImportError("No module named 'OpenEXR'")
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_openexr)
+    with pytest.raises(MissingPackageError, match="wildpose\\[exr\\]"):
+        DepthStageConfig(exports=("exr",))
+
+
 def test_depth_stage_never_works_above_the_input_resolution():
     # A 120x160 input is upscaled to 384x512 for the pose stage; the depth stage brings the
     # frames back to the input's size, with the input's intrinsics.

@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="generate a dynamic synthetic scene and process it (also without input)")
     ap.add_argument("--mesh", action="store_true", help="fuse a TSDF mesh (needs Open3D)")
     ap.add_argument("--mesh-formats", type=_csv, default=("ply",), help="ply,obj,glb")
-    ap.add_argument("--export", type=_csv, default=(), help="colmap,nerfstudio")
+    ap.add_argument("--export", type=_csv, default=(),
+                    help="any of colmap,nerfstudio,exr (exr: float32 depth, needs OpenEXR)")
     ap.add_argument("--no-preview", action="store_true", help="skip preview.mp4")
     ap.add_argument("--cvd-iters", type=int, nargs=2, metavar=("STAGE1", "STAGE2"),
                     default=(CVDConfig.stage1_iters, CVDConfig.stage2_iters),

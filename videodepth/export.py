@@ -1,7 +1,8 @@
 """Writers of the depth stage's outputs (docs/formats.md), all atomic.
 
 - depth: 16-bit PNG, value / 5000 = depth (TUM/Bonn scale; 0 = missing; depths beyond
-  65535 / 5000 = 13.107 units are written as 0), and float ``depth.npz``;
+  65535 / 5000 = 13.107 units are written as 0), float ``depth.npz``, and optionally
+  float32 OpenEXR (one channel ``Z``, ZIP compression; needs the ``OpenEXR`` package);
 - masks: 8-bit PNG, 255 = moving;
 - point clouds: binary little-endian PLY (x, y, z float32, red, green, blue uchar);
 - meshes: PLY / OBJ / GLB through Open3D (format from the suffix);
@@ -22,12 +23,13 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from wildpose.errors import InputError
+from wildpose.errors import InputError, MissingPackageError
 
 from wildpose.io.atomic import atomic_path, atomic_write_text
 from .fusion import PointCloud, _open3d
 
-__all__ = ["DEPTH_PNG_SCALE", "write_depth_png", "read_depth_png", "write_depth_npz",
+__all__ = ["DEPTH_PNG_SCALE", "write_depth_png", "read_depth_png", "write_depth_exr",
+           "read_depth_exr", "openexr", "write_depth_npz",
            "write_mask_png", "write_ply_points", "write_mesh", "write_colmap_text",
            "write_transforms_json", "opencv_to_opengl", "write_preview_video", "colorize_depth"]
 
@@ -58,6 +60,43 @@ def read_depth_png(path: str | Path, scale: float = DEPTH_PNG_SCALE) -> np.ndarr
     if img is None or img.dtype != np.uint16 or img.ndim != 2:
         raise InputError(f"{path}: not a 16-bit single-channel PNG")
     return img.astype(np.float32) / scale
+
+
+def openexr():
+    """The ``OpenEXR`` module (optional dependency, extra ``exr``)."""
+    try:
+        import OpenEXR
+    except ImportError as e:
+        raise MissingPackageError("EXR depth needs the OpenEXR package: pip install "
+                                  "'wildpose[exr]' (or pip install OpenEXR)") from e
+    return OpenEXR
+
+
+def write_depth_exr(path: str | Path, depth: np.ndarray) -> None:
+    """Float32 depth ``[H, W]`` as a one-channel (``Z``) OpenEXR image; 0 = missing
+    (non-finite and non-positive values are written as 0, as in the PNG)."""
+    exr = openexr()
+    depth = np.asarray(depth, np.float32)
+    if depth.ndim != 2:
+        raise InputError(f"depth EXR needs an [H, W] map, got {depth.shape}")
+    z = np.ascontiguousarray(np.where(np.isfinite(depth) & (depth > 0), depth, 0), np.float32)
+    header = {"compression": exr.ZIP_COMPRESSION, "type": exr.scanlineimage}
+    with atomic_path(Path(path)) as tmp:
+        with exr.File(header, {"Z": z}) as f:
+            f.write(str(tmp))
+
+
+def read_depth_exr(path: str | Path) -> np.ndarray:
+    """Inverse of :func:`write_depth_exr`: ``[H, W]`` float32, 0 = missing."""
+    exr = openexr()
+    try:
+        with exr.File(str(path)) as f:
+            channels = f.channels()
+            if "Z" not in channels:
+                raise InputError(f"{path}: no Z channel (has {sorted(channels)})")
+            return np.asarray(channels["Z"].pixels, np.float32)
+    except (OSError, RuntimeError) as e:
+        raise InputError(f"{path}: not a readable OpenEXR image ({e})") from e
 
 
 def write_depth_npz(path: str | Path, depth: np.ndarray, uncertainty: np.ndarray,

@@ -38,8 +38,9 @@ from scipy import ndimage
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
 
 from .cvd import CVDConfig, _windows, align_prior_scale, optimize_depth, scale_intrinsics
-from .export import (write_colmap_text, write_depth_npz, write_depth_png, write_mesh,
-                     write_ply_points, write_preview_video, write_transforms_json)
+from .export import (openexr, write_colmap_text, write_depth_exr, write_depth_npz,
+                     write_depth_png, write_mesh, write_ply_points, write_preview_video,
+                     write_transforms_json)
 from wildpose.io.atomic import atomic_path, atomic_write_text
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
 
@@ -49,7 +50,7 @@ __all__ = ["DepthStageConfig", "run_depth", "propagate_keyframe_disparity", "dep
 # Everything the depth stage adds to a pose folder (files and folders).
 DEPTH_OUTPUTS = ("depth.npz", "depth", "points.ply", "mesh.ply", "mesh.obj", "mesh.glb",
                  "sparse", "images", "transforms.json", "preview.mp4", "depth_run.json")
-_EXPORTS = ("colmap", "nerfstudio")
+_EXPORTS = ("colmap", "nerfstudio", "exr")
 _MESH_FORMATS = ("ply", "obj", "glb")
 
 
@@ -63,7 +64,8 @@ class DepthStageConfig:
         mesh: fuse a TSDF mesh (needs Open3D).
         mesh_formats: any of ``ply``, ``obj``, ``glb``.
         exports: any of ``colmap`` (``sparse/0`` + ``images/``), ``nerfstudio``
-            (``transforms.json`` + ``images/``).
+            (``transforms.json`` + ``images/``), ``exr`` (``depth_exr/``, float32 depth;
+            needs the ``OpenEXR`` package).
         preview: write ``preview.mp4``.
         static_threshold: a pixel is static where the pose stage's static probability
             (upsampled) exceeds this.
@@ -85,6 +87,8 @@ class DepthStageConfig:
         bad = [e for e in self.exports if e not in _EXPORTS]
         if bad:
             raise InputError(f"unknown export(s) {bad}; choose from {list(_EXPORTS)}")
+        if "exr" in self.exports:
+            openexr()  # a missing package is reported before any work, not at the end
         bad = [m for m in self.mesh_formats if m not in _MESH_FORMATS]
         if bad:
             raise InputError(f"unknown mesh format(s) {bad}; choose from {list(_MESH_FORMATS)}")
@@ -358,6 +362,9 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
             if "colmap" in cfg.exports:
                 write_colmap_text(tmp / "sparse" / "0", pose.c2w, pose.intrinsics, size,
                                   [f"{nm}.jpg" for nm in names], cloud)
+            if "exr" in cfg.exports:
+                for nm, d in zip(names, depth):
+                    write_depth_exr(tmp / "depth_exr" / f"{nm}.exr", d)
             if "nerfstudio" in cfg.exports:
                 write_transforms_json(tmp / "transforms.json", pose.c2w, pose.intrinsics, size,
                                       [f"images/{nm}.jpg" for nm in names],

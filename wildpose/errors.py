@@ -15,3 +15,7 @@ class MissingInputError(WildPoseError, FileNotFoundError):
 
 class OutputExistsError(WildPoseError, FileExistsError):
     """An output would overwrite an existing one and overwrite was not asked for."""
+
+
+class MissingPackageError(WildPoseError, ImportError):
+    """An optional package that a requested feature needs is not installed."""

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..errors import InputError, MissingInputError, WildPoseError
+from ..errors import InputError, MissingInputError, MissingPackageError
 from ..nets.checkpoint import CheckpointMismatchError, load_mast3r_backbone, load_wildpose_net
 from ..nets.corr import build_corr_pyramid, lookup_corr_features, lookup_corr_pyramid, pool_features
 from ..nets.mast3r import MASt3RBackbone
@@ -44,10 +44,6 @@ from .base import DepthPrior, EdgeUpdate, Features, MotionMasker, UpdateOperator
 __all__ = ["LearnedFrontendConfig", "MASt3RFeatures", "LearnedUpdateOperator",
            "LearnedMotionMasker", "MoGe2DepthPrior", "MissingPackageError", "moge_missing",
            "learned_frontend", "build_learned_frontend"]
-
-
-class MissingPackageError(WildPoseError, ImportError):
-    """An optional package that a requested feature needs is not installed."""
 
 
 @dataclass
