@@ -13,6 +13,7 @@ from videodepth.export import (opencv_to_opengl, read_depth_png, write_colmap_te
                                write_transforms_json)
 from videodepth.fusion import (FusionConfig, PointCloud, chamfer_distance, consistent_mask, fuse_points,
                                sample_mesh, tsdf_mesh)
+from wildpose.errors import InputError
 
 o3d = pytest.importorskip("open3d")
 
@@ -80,6 +81,24 @@ def test_depth_png_and_ply_round_trip(tmp_path):
     pc = o3d.io.read_point_cloud(str(tmp_path / "p.ply"))
     assert np.allclose(np.asarray(pc.points), cloud.points)
     assert np.allclose(np.asarray(pc.colors) * 255, cloud.colors)
+
+
+def test_depth_exr_round_trip(tmp_path):
+    pytest.importorskip("OpenEXR")
+    from videodepth.export import read_depth_exr, write_depth_exr
+
+    rng = np.random.default_rng(1)
+    d = rng.uniform(0.3, 80.0, (30, 40)).astype(np.float32)
+    d[0, 0], d[1, 1], d[2, 2] = 0, np.nan, -1.0  # missing, as in the PNG: 0
+    write_depth_exr(tmp_path / "d.exr", d)
+    back = read_depth_exr(tmp_path / "d.exr")
+    assert back.dtype == np.float32 and back.shape == d.shape
+    assert back[0, 0] == back[1, 1] == back[2, 2] == 0
+    ok = d > 0
+    np.testing.assert_array_equal(back[ok], d[ok])  # float32 exactly, beyond the PNG's range
+    (tmp_path / "bad.exr").write_bytes(b"not an exr")
+    with pytest.raises(InputError):
+        read_depth_exr(tmp_path / "bad.exr")
 
 
 def test_mesh_formats_read_back(tmp_path):
