@@ -118,13 +118,22 @@ def test_warmup_geometry_is_refused_under_pure_rotation():
     assert loc.initialize([loc.describe(seq.rgb[k]) for k in (0, 4, 8, 11)]) is None
 
 
-def test_median3x3_network_is_the_exact_median_filter():
+def test_min3x3_is_the_exact_minimum_filter():
+    from wildpose.frontend.classical import _min3x3
+
+    x = torch.rand(4, 9, 13, generator=torch.Generator().manual_seed(3))
+    ref = -F.max_pool2d(-x[:, None], 3, stride=1, padding=1)[:, 0]
+    assert torch.equal(_min3x3(x), ref)
+
+
+def test_median3x3_is_the_exact_median_filter():
     from scipy.ndimage import median_filter
 
     from wildpose.frontend.classical import _median3x3
 
     rng = np.random.default_rng(0)
-    for x in (rng.random((4, 9, 13)), rng.integers(0, 3, (2, 7, 5)).astype(float), rng.random((1, 1, 1))):
+    for x in (rng.random((4, 9, 13)), rng.integers(0, 3, (2, 7, 5)).astype(float), rng.random((1, 1, 1)),
+              rng.random((3, 45, 67))):
         ref = median_filter(x, size=(1, 3, 3), mode="nearest")
         np.testing.assert_array_equal(_median3x3(torch.from_numpy(x)).numpy(), ref)
 
