@@ -70,8 +70,10 @@ class TrackerConfig:
     evidence): on hololens-000 the true revisits, 8-38 degrees and 0.2-0.8 m apart, score
     0.03-0.3 (ordinary edges 4 frames apart: 0.13); all nine relocated pairs of a run were
     true revisits."""
-    final_iters: tuple[int, int] = (7, 12)
-    """Final global BA: two rounds (edges rebuilt in between), prior off."""
+    final_iters: tuple[int, int] = (12, 20)
+    """Final global BA: update rounds of its two passes (edges rebuilt in between), prior
+    off. It is where the loop edges act: on hololens-000 (same frontend) (7, 12) gave
+    0.297 m, (12, 20) 0.237 m for 40 s more; KITTI 0.733 / 0.741 m."""
     filler_iters: int = 4
     beta: float = 0.3
     two_view: TwoViewConfig | None = field(default_factory=TwoViewConfig)
