@@ -70,10 +70,11 @@ class TrackerConfig:
     evidence): on hololens-000 the true revisits, 8-38 degrees and 0.2-0.8 m apart, score
     0.03-0.3 (ordinary edges 4 frames apart: 0.13); all nine relocated pairs of a run were
     true revisits."""
-    final_iters: tuple[int, int] = (12, 20)
+    final_iters: tuple[int, int] = (7, 12)
     """Final global BA: update rounds of its two passes (edges rebuilt in between), prior
-    off. It is where the loop edges act: on hololens-000 (same frontend) (7, 12) gave
-    0.297 m, (12, 20) 0.237 m for 40 s more; KITTI 0.733 / 0.741 m."""
+    off. It is where the loop edges act: (12, 20) gave hololens-000 0.297 -> 0.237 m (same
+    frontend, 40 s more) but broke the dynamic-scene bench (ATE ratio 0.31 -> 0.36, mask
+    IoU 0.610 -> 0.598; BENCHMARKS.md)."""
     filler_iters: int = 4
     beta: float = 0.3
     two_view: TwoViewConfig | None = field(default_factory=TwoViewConfig)
