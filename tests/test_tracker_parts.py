@@ -190,3 +190,31 @@ def test_anchored_flow_outlasts_a_refresh_from_drifted_geometry():
     assert float(after.weight[0].mean()) < 0.5 * float(upd.weight[0].mean())
     assert torch.equal(after.target[1], upd.target[1])
     assert torch.equal(after.weight[1], upd.weight[1])
+
+
+def test_photometric_error_prefers_the_true_pose_and_refuses_no_overlap():
+    # The filler keeps a refined pose only if this error says it beats the interpolation.
+    from wildpose.geometry import se3_from_matrix
+    from wildpose.geometry.projective import projective_transform
+    from wildpose.tracker.filler import photometric_error
+    from wildpose.tracker.tracker import intrinsics_eighth, thumbnail
+
+    seq = generate(SceneConfig(height=240, width=320, frames=6, dynamic=0, seed=4))
+    K8 = intrinsics_eighth(torch.as_tensor(seq.intrinsics, dtype=torch.float32))
+    thumbs = [thumbnail(torch.from_numpy(seq.rgb[k]).permute(2, 0, 1).float() / 255) for k in (0, 5)]
+    assert thumbs[0].shape == (60, 80) and thumbs[0].dtype == torch.uint8
+    disps = torch.from_numpy(np.stack([_gt_disparity(seq, 0)] * 2)).float()
+    w2c = np.linalg.inv(seq.c2w[[0, 5]])
+
+    def error(w2c_j):
+        poses = se3_from_matrix(torch.from_numpy(np.stack([w2c[0], w2c_j]))).float()
+        proj = projective_transform(poses, disps, K8, torch.tensor([0]), torch.tensor([1]))
+        return float(photometric_error(thumbs[0][None], thumbs[1][None], proj.coords, proj.valid)[0])
+
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("y", 3, degrees=True).as_matrix()
+    away = np.eye(4)
+    away[:3, :3] = Rotation.from_euler("y", 150, degrees=True).as_matrix()
+    true, wrong = error(w2c[1]), error(turn @ w2c[1])
+    assert true < 0.5 * wrong, (true, wrong)
+    assert error(away @ w2c[1]) == float("inf")

@@ -53,7 +53,7 @@ class UpdateOperator(ABC):
     @abstractmethod
     def init_edges(self, frames_i: Features, frames_j: Features) -> Features:
         """Per-edge state [E, ...] for new edges; the inputs are ``encode`` outputs
-        (plus ``"image"``) gathered by ii and jj."""
+        (plus the tracker's ``"frame_index"`` and ``"thumb"``) gathered by ii and jj."""
 
     @abstractmethod
     def update(self, frames_i: Features, frames_j: Features, state: Features, coords: Tensor,

@@ -2,8 +2,11 @@
 
 Each non-keyframe starts from the SE3 interpolation of its neighbouring keyframes (by
 timestamp) and is refined by motion-only BA on edges from those keyframes, whose
-disparities are known; the edges' motion masks, splatted to the frame where the observed
-flow lands, give its static probability.
+disparities are known. The refined pose is kept only where it agrees better with the
+keyframes' images than the interpolation (median grey difference of the keyframes' cells
+where they land in the frame): flows from keyframes many frames away can pull a good
+interpolation off. The edges' motion masks at the kept poses, splatted to the frame where
+the observed flow lands, give its static probability.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from torch import Tensor
 
 from ..ba import bundle_adjust
 from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul, se3_to_matrix
-from ..geometry.projective import projective_transform
+from ..geometry.projective import pixel_grid, projective_transform
 
 BATCH = 32
 
@@ -39,6 +42,37 @@ def splat_dynamic(masks: Tensor, targets: Tensor, h: int, w: int, frame: Tensor,
     # Forward splatting leaves holes inside moving regions: close them.
     dyn = -F.max_pool2d(-F.max_pool2d(dyn, 3, 1, 1), 3, 1, 1)
     return 1 - dyn[:, 0]
+
+
+def photometric_error(thumb_i: Tensor, thumb_j: Tensor, coords: Tensor, valid: Tensor) -> Tensor:
+    """Median absolute grey difference [E] between the 1/8-res cells of frame i and where
+    they land in frame j (``coords`` [E, h, w, 2] in 1/8-res pixels, ``valid`` [E, h, w]),
+    on quarter-resolution grey thumbnails [E, h4, w4] uint8; inf where under a tenth of
+    the cells land inside frame j."""
+    gi, gj = thumb_i.float()[:, None] / 255, thumb_j.float()[:, None] / 255
+    h4, w4 = gi.shape[-2:]
+    h, w = coords.shape[1:3]
+    grid = pixel_grid(h, w).to(coords)[None].expand_as(coords)
+
+    def at(img, xy8):  # bilinear samples at 1/8-res coordinates (pixel centres: x4 = 2 x8 + 0.5)
+        x4 = 2 * xy8 + 0.5
+        norm = torch.stack([(x4[..., 0] + 0.5) / w4, (x4[..., 1] + 0.5) / h4], -1) * 2 - 1
+        return F.grid_sample(img, norm, mode="bilinear", padding_mode="zeros", align_corners=False)[:, 0]
+
+    x4 = 2 * coords + 0.5
+    inside = valid & (x4[..., 0] >= 0) & (x4[..., 0] <= w4 - 1) & (x4[..., 1] >= 0) & (x4[..., 1] <= h4 - 1)
+    diff = (at(gi, grid) - at(gj, coords)).abs()
+    diff = torch.where(inside, diff, torch.full_like(diff, float("nan"))).flatten(1)
+    err = torch.nanmedian(diff, dim=1).values
+    enough = inside.flatten(1).float().mean(1) >= 0.1
+    return torch.where(enough & torch.isfinite(err), err, torch.full_like(err, float("inf")))
+
+
+def _frame_error(err: Tensor, frame: Tensor, n: int) -> Tensor:
+    """Mean over each target frame's edges of the per-edge errors [E] (frame [E] in 0..n-1)."""
+    total = torch.zeros(n, dtype=err.dtype).index_add_(0, frame, err)
+    count = torch.zeros(n, dtype=err.dtype).index_add_(0, frame, torch.ones_like(err))
+    return total / count.clamp(min=1)
 
 
 def fill_trajectory(tracker, frames_again, static: bool):
@@ -124,16 +158,37 @@ def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
     jj = torch.tensor(dst) + nu
     op = tracker.operator.init_edges(fi, fj)
     mk = tracker.masker.init_edges(fi, fj)
-    masks = upd = None
-    for _ in range(cfg.filler_iters):
+
+    def error():  # per frame, of the current poses
         proj = projective_transform(poses, disps, store.intrinsics, ii, jj)
-        upd, op = tracker.operator.update(fi, fj, op, proj.coords, proj.valid)
+        err = photometric_error(fi["thumb"], fj["thumb"], proj.coords, proj.valid)
+        return _frame_error(err, jj - nu, nbatch)
+
+    def update():
+        proj = projective_transform(poses, disps, store.intrinsics, ii, jj)
+        upd, state = tracker.operator.update(fi, fj, op, proj.coords, proj.valid)
         masks = (tracker.masker.mask(fi, fj, mk, upd, proj.coords, proj.valid) if cfg.use_masks
                  else torch.ones_like(upd.weight[..., 0]))
-        eta = torch.ones_like(disps)
+        return upd, state, masks
+
+    err_interpolated = error() if cfg.filler_iters else None
+    for _ in range(cfg.filler_iters):
+        upd, op, masks = update()
         poses, _ = bundle_adjust(poses, disps, store.intrinsics, upd.target,
-                                 upd.weight * tracker.masker.ba_weight(masks)[..., None], eta, ii, jj, t0=nu,
-                                 motion_only=True, config=cfg.backend_ba)
+                                 upd.weight * tracker.masker.ba_weight(masks)[..., None],
+                                 torch.ones_like(disps), ii, jj, t0=nu, motion_only=True,
+                                 config=cfg.backend_ba)
+    if cfg.filler_iters:
+        # The refinement stays only where it brought the keyframes' pixels closer to what
+        # the frame shows: flows from keyframes several frames away can pull a good
+        # interpolation off (KITTI: 0.73 m refined everywhere, 0.58 interpolated, 0.57 so).
+        refined = error() <= err_interpolated
+        poses = torch.cat([poses[:nu], torch.where(refined[:, None], poses[nu:], init)])
+        tracker.counts["filler_refined"] = tracker.counts.get("filler_refined", 0) + int(refined.sum())
+        tracker.counts["filler_interpolated"] = (tracker.counts.get("filler_interpolated", 0)
+                                                 + int((~refined).sum()))
+    # The masks of the poses kept.
+    upd, op, masks = update()
     probs = splat_dynamic(masks, upd.target, tracker.h, tracker.w, jj - nu, nbatch)
     mats = se3_to_matrix(se3_inv(poses[nu:])).double().numpy()
     for b, (f, _, _) in enumerate(batch):

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from ..ba import BAConfig, bundle_adjust
@@ -68,12 +69,20 @@ def _to_tensor_image(image: np.ndarray) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255
 
 
+def thumbnail(image: Tensor) -> Tensor:
+    """Quarter-resolution grey [H/4, W/4] uint8 of a [3, H, W] float image in [0, 1]: what
+    the trajectory filler compares its pose candidates on."""
+    grey = (0.299 * image[0] + 0.587 * image[1] + 0.114 * image[2])[None, None]
+    return (F.avg_pool2d(grey, 4)[0, 0].clamp(0, 1) * 255 + 0.5).to(torch.uint8)
+
+
 def encode_frame(operator: UpdateOperator, masker: MotionMasker, image: Tensor,
                  frame_index: int) -> dict[str, Tensor]:
     """Per-frame features of both frontend parts, plus the frame's input index."""
     feats = operator.encode(image)
     feats.update(masker.encode(image))
     feats["frame_index"] = torch.tensor(int(frame_index))
+    feats["thumb"] = thumbnail(image)
     return feats
 
 
