@@ -1,12 +1,13 @@
 """Trajectory filler: a pose and a static-probability map for every input frame.
 
 Each non-keyframe starts from the SE3 interpolation of its neighbouring keyframes (by
-timestamp) and is refined by motion-only BA on edges from those keyframes, whose
-disparities are known. The refined pose is kept only where it agrees better with the
-keyframes' images than the interpolation (median grey difference of the keyframes' cells
-where they land in the frame): flows from keyframes many frames away can pull a good
-interpolation off. The edges' motion masks at the kept poses, splatted to the frame where
-the observed flow lands, give its static probability.
+timestamp; past the last keyframe, the last two keyframes' motion continued) and is
+refined by motion-only BA on edges from those keyframes, whose disparities are known. The
+refined pose is kept only where it agrees better with the keyframes' images than the
+interpolation (median grey difference of the keyframes' cells where they land in the
+frame): flows from keyframes many frames away can pull a good interpolation off. The
+edges' motion masks at the kept poses, splatted to the frame where the observed flow
+lands, give its static probability.
 """
 
 from __future__ import annotations
@@ -137,13 +138,15 @@ def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
     loc = {k: a for a, k in enumerate(used)}
     nu, nbatch = len(used), len(batch)
 
-    # Initial poses: interpolation between the neighbours by timestamp.
-    p0 = torch.stack([store.poses[ks[0]] for ks in nb])
-    p1 = torch.stack([store.poses[ks[-1]] for ks in nb])
+    # Initial poses: interpolation between the neighbours by timestamp; past the last
+    # keyframe, the last two keyframes' motion continued.
+    ends = [ks if len(ks) == 2 or nk < 2 else [nk - 2, nk - 1] for ks in nb]
+    p0 = torch.stack([store.poses[ks[0]] for ks in ends])
+    p1 = torch.stack([store.poses[ks[-1]] for ks in ends])
     alpha = []
-    for (f, t, _), ks in zip(batch, nb):
+    for (f, t, _), ks in zip(batch, ends):
         t0, t1 = kf_ts[ks[0]], kf_ts[ks[-1]]
-        alpha.append(0.0 if t1 == t0 else float(np.clip((t - t0) / (t1 - t0), 0, 1)))
+        alpha.append(0.0 if t1 == t0 else float(max((t - t0) / (t1 - t0), 0)))
     init = interpolate_pose(p0, p1, torch.tensor(alpha, dtype=p0.dtype))
     poses = torch.cat([store.poses[used], init])
     disps = torch.cat([store.disps[used], torch.ones(nbatch, tracker.h, tracker.w)])
