@@ -218,3 +218,19 @@ def test_photometric_error_prefers_the_true_pose_and_refuses_no_overlap():
     true, wrong = error(w2c[1]), error(turn @ w2c[1])
     assert true < 0.5 * wrong, (true, wrong)
     assert error(away @ w2c[1]) == float("inf")
+
+
+def test_filler_interpolation_continues_the_motion_past_the_last_keyframe():
+    # Frames after the last keyframe start from the last two keyframes' motion continued:
+    # alpha = 2 is one more step of the same relative motion.
+    from wildpose.geometry import se3_exp, se3_inv, se3_mul
+    from wildpose.tracker.filler import interpolate_pose
+
+    p0 = se3_exp(torch.tensor([[0.1, -0.2, 0.3, 0.05, 0.02, -0.1]], dtype=torch.float64))
+    step = se3_exp(torch.tensor([[0.5, 0.1, -0.2, 0.1, -0.05, 0.2]], dtype=torch.float64))
+    p1 = se3_mul(step, p0)
+    two = interpolate_pose(p0, p1, torch.tensor([2.0], dtype=torch.float64))
+    expected = se3_mul(step, p1)
+    # Compare as motions (a quaternion and its negative are the same rotation).
+    diff = se3_mul(two, se3_inv(expected))
+    assert float(diff[0, :3].norm()) < 1e-9 and abs(abs(float(diff[0, 6])) - 1) < 1e-9
