@@ -234,3 +234,11 @@ def test_filler_interpolation_continues_the_motion_past_the_last_keyframe():
     # Compare as motions (a quaternion and its negative are the same rotation).
     diff = se3_mul(two, se3_inv(expected))
     assert float(diff[0, :3].norm()) < 1e-9 and abs(abs(float(diff[0, 6])) - 1) < 1e-9
+
+
+def test_flow_magnitude_is_exactly_the_norm():
+    from wildpose.frontend.classical import flow_magnitude
+
+    flow = np.random.default_rng(0).standard_normal((45, 67, 2)).astype(np.float32) * 20
+    flow[3, 4] = np.nan
+    assert np.array_equal(flow_magnitude(flow), np.linalg.norm(flow, axis=-1), equal_nan=True)

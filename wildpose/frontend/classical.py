@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -24,7 +25,8 @@ from torch import Tensor
 from ..geometry.projective import pixel_grid
 from .base import EdgeUpdate, Features, MotionMasker, UpdateOperator
 
-__all__ = ["DISConfig", "DISFlowOperator", "MaskConfig", "ResidualMotionMasker", "dis_flow"]
+__all__ = ["DISConfig", "DISFlowOperator", "MaskConfig", "ResidualMotionMasker", "dis_flow",
+           "flow_magnitude"]
 
 _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
             "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
@@ -75,11 +77,19 @@ def dis_flow(dis, src: np.ndarray, dst: np.ndarray, init: np.ndarray | None) -> 
     return dis.calc(src, dst, np.ascontiguousarray(init, dtype=np.float32))
 
 
-def _sample(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    h, w = flow.shape[:2]
+@functools.lru_cache(maxsize=8)
+def _pixel_maps(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """x and y coordinates [h, w] float32 of every pixel (read-only, shared)."""
     gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    return cv2.remap(img, gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    gx.flags.writeable = gy.flags.writeable = False
+    return gx, gy
+
+
+def flow_magnitude(flow: np.ndarray) -> np.ndarray:
+    """|flow| [H, W] of a flow [H, W, 2]; the same values as ``np.linalg.norm(flow, axis=-1)``
+    at a tenth of its cost."""
+    u, v = flow[..., 0], flow[..., 1]
+    return np.sqrt(u * u + v * v)
 
 
 class DISFlowOperator(UpdateOperator):
@@ -197,9 +207,11 @@ class DISFlowOperator(UpdateOperator):
     def _confidence(self, src, dst, fwd, bwd) -> np.ndarray:
         """Per DIS-resolution pixel confidence in [0, 1] from forward-backward and photometric
         consistency; 0 where the flow leaves the image."""
-        bwd_at = _sample(bwd, fwd)
-        fb = np.linalg.norm(fwd + bwd_at, axis=-1)
-        warped = _sample(dst.astype(np.float32) / 255, fwd)
+        gx, gy = _pixel_maps(*fwd.shape[:2])
+        mx, my = gx + fwd[..., 0], gy + fwd[..., 1]
+        at = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+        fb = flow_magnitude(fwd + cv2.remap(bwd, mx, my, **at))
+        warped = cv2.remap(dst.astype(np.float32) / 255, mx, my, **at)
         photo = np.abs(src.astype(np.float32) / 255 - warped)
         conf = np.exp(-(fb / self.cfg.fb_sigma) ** 2 - (photo / self.cfg.photo_sigma) ** 2)
         return np.nan_to_num(conf, nan=0.0).astype(np.float32)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..frontend.classical import flow_magnitude
+
 
 class MotionFilter:
     """Mean DIS flow magnitude from the last keyframe, in 1/8-res pixels (DROID-SLAM's
@@ -29,7 +31,7 @@ class MotionFilter:
             return True
         flow = self._dis.calc(self._last, small, None)
         # quarter-res pixels -> 1/8-res pixels
-        self.last_motion = float(np.linalg.norm(flow, axis=-1).mean()) / 2
+        self.last_motion = float(flow_magnitude(flow).mean()) / 2
         return self.last_motion > self.thresh
 
     def set_keyframe(self, image: np.ndarray) -> None:
