@@ -242,3 +242,30 @@ def test_flow_magnitude_is_exactly_the_norm():
     flow = np.random.default_rng(0).standard_normal((45, 67, 2)).astype(np.float32) * 20
     flow[3, 4] = np.nan
     assert np.array_equal(flow_magnitude(flow), np.linalg.norm(flow, axis=-1), equal_nan=True)
+
+
+def test_removed_keyframes_leave_nothing_in_the_edge_cache():
+    # Memory must grow with the keyframes, not with the frames: the per-pair flow cache
+    # drops a removed keyframe's pairs, and each cached edge owns its own storage (a view
+    # would keep the whole batch of edges it was cut from alive).
+    from wildpose.frontend.classical import DISFlowOperator, ResidualMotionMasker
+    from wildpose.io import Calibration, Preprocessor
+    from wildpose.tracker.config import TrackerConfig
+    from wildpose.tracker.tracker import Tracker
+
+    seq = generate(SceneConfig(height=120, width=160, frames=30, motion="lateral", dynamic=0, seed=1))
+    pre = Preprocessor(Calibration(np.asarray(seq.intrinsics, np.float64)), (120, 160),
+                       target_area=120 * 160)
+    # A low motion threshold makes nearly every frame a keyframe, so some are removed.
+    tracker = Tracker(pre.intrinsics, pre.working_size, DISFlowOperator(), ResidualMotionMasker(),
+                      config=TrackerConfig(motion_thresh=0.3))
+    with torch.no_grad():
+        for k, rgb in enumerate(seq.rgb):
+            tracker.track(k, float(k), pre(rgb))
+    assert tracker.counts["keyframes_removed"] > 0
+    keyframes = set(tracker.store.frame_index)
+    cached = {f for pair in tracker.pair_state for f in pair}
+    assert cached <= keyframes, f"cache holds removed keyframes {sorted(cached - keyframes)}"
+    for op, mk in tracker.pair_state.values():
+        for t in (*op.values(), *mk.values()):
+            assert t.untyped_storage().nbytes() == t.numel() * t.element_size()

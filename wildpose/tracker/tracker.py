@@ -280,9 +280,7 @@ class Tracker:
             d = frame_distance(self.store.poses, self.store.disps, self.K8,
                                torch.tensor([t - 2]), torch.tensor([t - 1]), cfg.beta)
             if float(d) < cfg.keyframe_thresh:
-                self.graph.remove_keyframe(t - 1)
-                self._keypoints.pop(self.store.frame_index[t - 1], None)
-                self.store.remove(t - 1)
+                self._forget_keyframe(t - 1)
                 self.counts["keyframes_removed"] += 1
                 return
         self._rounds(cfg.iters_new, t0=t0)
@@ -302,9 +300,7 @@ class Tracker:
             fi, fj = self.store.edge_features(ii), self.store.edge_features(jj)
             st = self.operator.init_edges(fi, fj)
             ms = self.masker.init_edges(fi, fj)
-            for k, (i, j) in enumerate(missing):
-                self.pair_state[(fidx[i], fidx[j])] = ({a: v[k] for a, v in st.items()},
-                                                      {a: v[k] for a, v in ms.items()})
+            self._cache_pairs(missing, st, ms)
         states = [self.pair_state[(fidx[i], fidx[j])] for i, j in pairs]
         op = {k: torch.stack([s[0][k] for s in states]) for k in states[0][0]}
         mk = {k: torch.stack([s[1][k] for s in states]) for k in states[0][1]}
@@ -317,11 +313,25 @@ class Tracker:
         op, mk = self._edge_states(pairs)
         self.graph.add(torch.tensor([p[0] for p in pairs]), torch.tensor([p[1] for p in pairs]), op, mk)
 
-    def _remember(self, ii: Tensor, jj: Tensor, op: dict, mk: dict):
+    def _cache_pairs(self, pairs: list[tuple[int, int]], op: dict, mk: dict):
+        """Store each edge's operator and masker state under its frames' input indices.
+        Each entry is its own copy: a view would keep the whole batch it came from alive
+        for as long as any one of its edges stays in the cache."""
         fidx = self.store.frame_index
-        for k, (i, j) in enumerate(zip(ii.tolist(), jj.tolist())):
-            self.pair_state[(fidx[i], fidx[j])] = ({a: v[k] for a, v in op.items()},
-                                                  {a: v[k] for a, v in mk.items()})
+        for k, (i, j) in enumerate(pairs):
+            self.pair_state[(fidx[i], fidx[j])] = ({a: v[k].clone() for a, v in op.items()},
+                                                  {a: v[k].clone() for a, v in mk.items()})
+
+    def _remember(self, ii: Tensor, jj: Tensor, op: dict, mk: dict):
+        self._cache_pairs(list(zip(ii.tolist(), jj.tolist())), op, mk)
+
+    def _forget_keyframe(self, k: int):
+        """Remove keyframe k (store position) with its edges and everything cached for it."""
+        f = self.store.frame_index[k]
+        self.graph.remove_keyframe(k)
+        self._keypoints.pop(f, None)
+        self.pair_state = {p: s for p, s in self.pair_state.items() if f not in p}
+        self.store.remove(k)
 
     # ------------------------------------------------------------------ optimisation
     def _iterate(self, ii: Tensor, jj: Tensor, op: dict, mk: dict, t0: int, ba: BAConfig,
