@@ -15,8 +15,11 @@ Initialisation (``"init"`` in the JSON), chosen by ``--init``:
   hololens.
 - ``wp-pose``: the real pose stage on the same frames gives the poses, the BA disparity
   (propagated to every frame, as ``wp-depth`` does) and the static probability; the ground
-  truth is scaled into the reconstruction by the Sim(3) trajectory alignment.
-  ``--inputs-cache DIR`` stores these inputs as ``DIR/<sequence>-<frames>f.npz`` and reuses them on
+  truth is scaled into the reconstruction by the Sim(3) trajectory alignment. With
+  ``--track-all-frames`` the pose stage tracks all 373 hololens frames and the depth stage
+  gets every 10th (what ``wp-depth --depth-every 10`` does): the same 38 frames for depth,
+  with poses from small baselines. The generator sequences are tracked whole either way.
+  ``--inputs-cache DIR`` stores these inputs as ``DIR/<sequence>-<frames>f.npz`` (``-38of373f`` when all are tracked) and reuses them on
   later runs, so that experiments on the depth stage skip the pose stage (minutes); a
   cached file is the output of the pose stage *at the time it was written*, so delete it
   after changing the pose stage. Reported numbers come from runs without the cache.
@@ -66,12 +69,17 @@ def _down_mask(mask: np.ndarray, factor: int) -> np.ndarray:
 
 def make_inputs(name: str, args) -> dict:
     """Frames, poses, intrinsics, initial disparity, static probability and ground truth."""
+    tracked = None  # frames the pose stage tracks, when more than those given depth
     if name == "hololens-000":
-        seq = load("deepvideomvs", args.data, "hololens-000").subset(np.arange(0, 373, 10))
+        full = load("deepvideomvs", args.data, "hololens-000")
+        sel = np.arange(0, len(full), 10)
+        seq = full.subset(sel)
         rgb = np.stack(list(seq.frames()))
         gt = np.stack([seq.depth(i) for i in range(len(seq))])
         dynamic = np.zeros(gt.shape, bool)
         c2w, K = seq.gt_c2w, seq.intrinsics
+        if args.track_all_frames:
+            tracked = (lambda: np.stack(list(full.frames())), sel, len(full))
     else:
         from wildpose.synth import SceneConfig, generate
 
@@ -81,8 +89,12 @@ def make_inputs(name: str, args) -> dict:
         rgb, gt, dynamic, c2w, K = seq.rgb, seq.depth, seq.dynamic_mask, seq.c2w, seq.intrinsics
     K = np.asarray(K, np.float64)
     if args.init == "wp-pose":
-        return _cached(args.inputs_cache, f"{name}-{len(rgb)}f",
-                       lambda: _wp_pose_inputs(rgb, gt, dynamic, c2w, K))
+        if tracked is None:
+            return _cached(args.inputs_cache, f"{name}-{len(rgb)}f",
+                           lambda: _wp_pose_inputs(rgb, np.arange(len(rgb)), gt, dynamic, c2w, K))
+        frames, positions, n_tracked = tracked
+        return _cached(args.inputs_cache, f"{name}-{len(rgb)}of{n_tracked}f",
+                       lambda: _wp_pose_inputs(frames(), positions, gt, dynamic, c2w, K))
     init = simulate_ba_init(gt, factor=8, noise=0.15, scale_jitter=0.1, seed=args.seed)
     return {"rgb": rgb, "gt": gt, "dynamic": dynamic, "c2w": c2w, "K": K,
             "init": init, "static_prob": 1.0 - _down_mask(dynamic, 8)}
@@ -103,27 +115,31 @@ def _cached(folder: str | None, name: str, compute) -> dict:
     return inputs
 
 
-def _wp_pose_inputs(rgb, gt, dynamic, gt_c2w, K) -> dict:
+def _wp_pose_inputs(tracked_rgb, positions, gt, dynamic, gt_c2w, K) -> dict:
     """The real pipeline's inputs: poses, BA disparity (propagated to every frame) and
-    static probability from the pose stage. Its reconstruction has its own scale, so the
-    ground truth is brought into it by the Sim(3) that aligns the trajectories, which keeps
-    the depth metrics (median scale and shift) and the temporal check meaningful."""
+    static probability from the pose stage, which tracks ``tracked_rgb``; the depth stage
+    gets its frames at ``positions`` (as ``wp-depth --depth-every`` does), whose ground
+    truth ``gt`` / ``gt_c2w`` is. The reconstruction has its own scale, so the ground
+    truth is brought into it by the Sim(3) that aligns the trajectories at ``positions``,
+    which keeps the depth metrics (median scale and shift) and the temporal check
+    meaningful."""
     from eval.metrics.trajectory import align_trajectory
     from videodepth.pipeline import propagate_keyframe_disparity
     from wildpose.io import Calibration, frames_from_arrays
     from wildpose.pipeline import estimate_poses
     from wildpose.tracker.tracker import intrinsics_eighth
 
-    res, pre = estimate_poses(frames_from_arrays(rgb), Calibration(K), progress=False)
+    res, pre = estimate_poses(frames_from_arrays(tracked_rgb), Calibration(K), progress=False)
     # The BA maps cover the working crop (a few pixels smaller than the input at most);
     # the optimiser resamples them onto the input frames' grid.
     K8 = intrinsics_eighth(torch.as_tensor(pre.intrinsics)).numpy()
-    init = propagate_keyframe_disparity(res.keyframe_disps, res.keyframe_positions, res.c2w, K8)
+    init = propagate_keyframe_disparity(res.keyframe_disps, res.keyframe_positions, res.c2w, K8,
+                                        positions=positions)
+    c2w = res.c2w[positions].copy()
     # Express the ground truth in the reconstruction's frame and scale.
-    _, _, _, s = align_trajectory(res.c2w, gt_c2w)
-    c2w = res.c2w.copy()
-    return {"rgb": rgb, "gt": gt / s, "dynamic": dynamic, "c2w": c2w, "K": K,
-            "init": init, "static_prob": res.static_prob}
+    _, _, _, s = align_trajectory(c2w, gt_c2w)
+    return {"rgb": tracked_rgb[positions], "gt": gt / s, "dynamic": dynamic, "c2w": c2w, "K": K,
+            "init": init, "static_prob": res.static_prob[positions]}
 
 
 def evaluate(name: str, args, cfg: CVDConfig, mesh: bool) -> dict:
@@ -176,13 +192,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init", choices=["simulated", "wp-pose"], default="simulated",
                     help="initial poses/disparity: GT poses + degraded GT depth, or the real pose stage")
+    ap.add_argument("--track-all-frames", action="store_true",
+                    help="with --init wp-pose: the pose stage tracks all 373 hololens frames and "
+                         "the depth stage takes every 10th (wp-depth --depth-every 10)")
     ap.add_argument("--inputs-cache", metavar="DIR",
                     help="with --init wp-pose: reuse / store the pose stage's output as DIR/<sequence>-<frames>f.npz")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = CVDConfig(stage1_iters=args.stage1_iters, stage2_iters=args.stage2_iters,
                     si_scale=args.si_scale, grad_beta=args.grad_beta, w_normal=args.w_normal)
-    result = {"init": INIT if args.init == "simulated" else "wp-pose (weight-free frontend)",
+    result = {"init": INIT if args.init == "simulated" else "wp-pose (weight-free frontend)" + (
+                  ", hololens: all frames tracked, depth on every 10th" if args.track_all_frames
+                  else ""),
               "threads": args.threads,
               "config": {"stage1_iters": cfg.stage1_iters, "stage2_iters": cfg.stage2_iters,
                          "si_scale": cfg.si_scale, "grad_beta": cfg.grad_beta, "w_normal": cfg.w_normal,

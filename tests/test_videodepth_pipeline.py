@@ -2,6 +2,8 @@
 ground truth, and its bad-input behaviour."""
 
 import errno
+import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -154,6 +156,8 @@ def test_cli_runs_the_depth_stage_alone(done, tmp_path, capsys):
     assert (folder / "mesh.obj").is_file() and (folder / "sparse" / "0" / "cameras.txt").is_file()
     assert main(["--pose-dir", str(tmp_path / "missing"), "--quiet"]) == 2
     assert "pose folder not found" in capsys.readouterr().err
+    assert main(["--pose-dir", str(folder), "--overwrite", "--depth-every", "0", "--quiet"]) == 2
+    assert "--depth-every" in capsys.readouterr().err
 
 
 def test_exr_export_holds_the_float_depth(done):
@@ -207,3 +211,40 @@ def test_depth_stage_never_works_above_the_input_resolution():
                                      big.intrinsics, big)
     assert same.shape == (2, *big.working_size, 3)
     np.testing.assert_allclose(Ks, big.intrinsics)
+
+
+def test_depth_every_kth_frame_keeps_their_poses(shared_data, tmp_path):
+    folder = tmp_path / "poses"
+    gt, disps, seq, idx = _make_pose_folder(shared_data, folder)
+    cfg = replace(FAST, every=3, mesh=False)
+    summary = run_depth(folder, config=cfg, progress=False)
+    sel = np.arange(0, N, 3)
+    assert summary["frames"] == len(sel) and summary["every"] == 3
+    with np.load(folder / "depth.npz") as d:
+        assert list(d["frame_indices"]) == list(idx[sel])
+        depth = d["depth"]
+    frames = json.loads((folder / "transforms.json").read_text())["frames"]
+    opengl = np.diag([1.0, -1.0, -1.0, 1.0])
+    got = np.array([f["transform_matrix"] for f in frames])
+    np.testing.assert_allclose(got, seq.gt_c2w[idx[sel]] @ opengl, atol=1e-6)
+    # The subset's depth is as good as the same frames' depth from the full run.
+    up = lambda x: np.stack([cv2.resize(m, gt.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for m in x])
+    assert depth_metrics(up(depth), gt[sel]).abs_rel < 0.2
+    with pytest.raises(InputError, match="at least 2"):
+        run_depth(folder, config=replace(FAST, every=N), overwrite=True, progress=False)
+    with pytest.raises(InputError, match="positive integer"):
+        DepthStageConfig(every=0)
+
+
+def test_propagated_disparity_of_chosen_frames_equals_the_full_run():
+    rng = np.random.default_rng(0)
+    n, h, w = 7, 12, 16
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    c2w[:, 0, 3] = np.linspace(0, 0.3, n)
+    c2w[:, 2, 3] = np.linspace(0, 0.2, n)
+    disps = rng.uniform(0.2, 1.0, (3, h, w)).astype(np.float32)
+    K = np.array([14.0, 14.0, 8.0, 6.0])
+    full = vp.propagate_keyframe_disparity(disps, np.array([0, 3, 6]), c2w, K)
+    part = vp.propagate_keyframe_disparity(disps, np.array([0, 3, 6]), c2w, K, positions=[1, 4, 5])
+    assert np.array_equal(part, full[[1, 4, 5]])
+    assert np.array_equal(full[3], disps[1]) and not np.array_equal(full[1], disps[0])

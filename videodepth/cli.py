@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Adam iterations of the two optimisation stages")
     ap.add_argument("--window", type=int, default=CVDConfig.window,
                     help="frames per optimisation window (bounds memory)")
+    ap.add_argument("--depth-every", type=int, default=1, metavar="K",
+                    help="depth for every K-th tracked frame only; the pose stage still tracks "
+                         "all frames, which gives better poses than --stride K (default 1)")
     return ap
 
 
@@ -62,12 +65,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="wp-depth: %(message)s")
     tune_allocator()
-    cfg = DepthStageConfig(cvd=CVDConfig(stage1_iters=args.cvd_iters[0],
-                                         stage2_iters=args.cvd_iters[1], window=args.window),
-                           mesh=args.mesh, mesh_formats=args.mesh_formats,
-                           exports=args.export, preview=not args.no_preview)
     progress = not args.quiet
     try:
+        cfg = DepthStageConfig(cvd=CVDConfig(stage1_iters=args.cvd_iters[0],
+                                             stage2_iters=args.cvd_iters[1], window=args.window),
+                               mesh=args.mesh, mesh_formats=args.mesh_formats,
+                               exports=args.export, preview=not args.no_preview,
+                               every=args.depth_every)
         t = time.perf_counter()
         frames = None
         if args.pose_dir:

@@ -72,6 +72,12 @@ class DepthStageConfig:
         prior_w_normal: the optimiser's normal weight when the initialisation is a depth
             prior (MegaSaM's 5 for mono-depth maps); the BA initialisation uses
             ``cvd.w_normal`` (see :class:`~videodepth.cvd.CVDConfig`).
+        every: depth for every ``every``-th frame of the pose folder only (positions 0,
+            every, 2 every, ...). Tracking all frames and computing depth for a subset
+            gives the subset better poses than tracking the subset alone: small baselines
+            are what the tracker needs (hololens-000, depth on every 10th frame: Abs.Rel
+            0.58 -> 0.27 with all frames tracked, 0.66 -> 0.57 with only those 38 tracked;
+            BENCHMARKS.md).
     """
 
     cvd: CVDConfig = field(default_factory=CVDConfig)
@@ -82,8 +88,11 @@ class DepthStageConfig:
     preview: bool = True
     static_threshold: float = 0.5
     prior_w_normal: float = 5.0
+    every: int = 1
 
     def __post_init__(self) -> None:
+        if int(self.every) != self.every or self.every < 1:
+            raise InputError(f"every (--depth-every) must be a positive integer, got {self.every}")
         bad = [e for e in self.exports if e not in _EXPORTS]
         if bad:
             raise InputError(f"unknown export(s) {bad}; choose from {list(_EXPORTS)}")
@@ -96,35 +105,37 @@ class DepthStageConfig:
 
 # ----------------------------------------------------------------------------- inputs
 def propagate_keyframe_disparity(disps: np.ndarray, keyframes: np.ndarray, c2w: np.ndarray,
-                                 intrinsics) -> np.ndarray:
-    """Disparity for every frame from the keyframes' (BA) disparity.
+                                 intrinsics, positions: np.ndarray | None = None) -> np.ndarray:
+    """Disparity for every frame (or the frames at ``positions``) from the keyframes' (BA)
+    disparity.
 
     Args:
         disps: ``[K, h, w]`` keyframe disparity (> 0).
         keyframes: ``[K]`` positions of the keyframes in 0..N-1.
         c2w: ``[N, 4, 4]``; intrinsics: ``[4]`` of the ``h x w`` maps.
+        positions: ``[M]`` frames (in 0..N-1) to compute; None for all N.
     Returns:
-        ``[N, h, w]`` float32: keyframes copied; other frames get the nearest keyframe's
+        ``[M, h, w]`` float32: keyframes copied; other frames get the nearest keyframe's
         points projected in (largest disparity wins), holes filled from the nearest pixel.
     """
-    n, (k, h, w) = len(c2w), disps.shape
+    k, h, w = disps.shape
     if k == 0:
         raise InputError("keyframes.npz holds no keyframe disparity")
+    positions = np.arange(len(c2w)) if positions is None else np.asarray(positions, np.int64)
     fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
-    w2c = np.linalg.inv(c2w)
-    out = np.zeros((n, h, w), np.float32)
-    nearest = np.abs(np.arange(n)[:, None] - np.asarray(keyframes)[None]).argmin(1)
-    for i in range(n):
-        kf = int(nearest[i])
+    out = np.zeros((len(positions), h, w), np.float32)
+    nearest = np.abs(positions[:, None] - np.asarray(keyframes)[None]).argmin(1)
+    for m, i in enumerate(positions.tolist()):
+        kf = int(nearest[m])
         src = int(keyframes[kf])
         if src == i:
-            out[i] = disps[kf]
+            out[m] = disps[kf]
             continue
         d = disps[kf].reshape(-1).astype(np.float64)
         ok = d > 0
-        T = w2c[i] @ c2w[src]
+        T = np.linalg.inv(c2w[i]) @ c2w[src]
         q = (rays[ok] / d[ok, None]) @ T[:3, :3].T + T[:3, 3]
         front = q[:, 2] > 1e-6
         q = q[front]
@@ -135,10 +146,10 @@ def propagate_keyframe_disparity(disps: np.ndarray, keyframes: np.ndarray, c2w: 
         np.maximum.at(flat, pv[inside] * w + pu[inside], 1.0 / q[inside, 2])
         img = flat.reshape(h, w)
         if not (img > 0).any():  # no overlap at all: fall back to the keyframe's map
-            out[i] = disps[kf]
+            out[m] = disps[kf]
             continue
         _, (iv, iu) = ndimage.distance_transform_edt(img <= 0, return_indices=True)
-        out[i] = img[iv, iu]
+        out[m] = img[iv, iu]
     return out
 
 
@@ -169,8 +180,9 @@ def _preprocessor(pose, run_info: dict):
                      f"{pose.image_size}, intrinsics {pose.intrinsics.tolist()}) from run.json")
 
 
-def _read_frames(pose, run_info: dict, frames, pre) -> np.ndarray:
-    """Working-resolution frames ``[N, h, w, 3]`` of the pose folder's frames."""
+def _read_frames(pose, run_info: dict, frames, pre, positions: np.ndarray) -> np.ndarray:
+    """Working-resolution frames ``[M, h, w, 3]`` of the pose folder's frames at
+    ``positions``; ``frames``, when given, holds all N of the pose folder's frames."""
     n = len(pose.frame_indices)
     if frames is None:
         from wildpose.io.frames import open_source
@@ -184,12 +196,12 @@ def _read_frames(pose, run_info: dict, frames, pre) -> np.ndarray:
         sel = spec.get("selection", {})
         source = open_source(path, stride=sel.get("stride", 1), start=sel.get("start", 0),
                              end=sel.get("end"), max_frames=sel.get("max_frames"), min_frames=0)
-        wanted = {int(f): k for k, f in enumerate(pose.frame_indices)}
-        out = [None] * n
+        wanted = {int(pose.frame_indices[p]): k for k, p in enumerate(positions)}
+        out = [None] * len(positions)
         for fr in source:
             if fr.index in wanted:
                 out[wanted[fr.index]] = pre(fr.rgb)
-        missing = [int(pose.frame_indices[k]) for k, f in enumerate(out) if f is None]
+        missing = [int(pose.frame_indices[positions[k]]) for k, f in enumerate(out) if f is None]
         if missing:
             raise InputError(f"input {path} lacks {len(missing)} frame(s) of the pose folder, "
                              f"e.g. frame {missing[0]} (pose folder and input do not match)")
@@ -202,7 +214,7 @@ def _read_frames(pose, run_info: dict, frames, pre) -> np.ndarray:
     if tuple(frames.shape[1:3]) != tuple(pose.input_size):
         raise InputError(f"frames are {frames.shape[1]}x{frames.shape[2]} but the pose folder's "
                          f"input was {pose.input_size[0]}x{pose.input_size[1]}")
-    return np.stack([pre(f) for f in frames])
+    return np.stack([pre(frames[p]) for p in positions])
 
 
 def depth_stage_frames(rgb: np.ndarray, intrinsics, pre) -> tuple[np.ndarray, np.ndarray]:
@@ -228,25 +240,29 @@ def depth_stage_frames(rgb: np.ndarray, intrinsics, pre) -> tuple[np.ndarray, np
     return frames, scale_intrinsics(intrinsics, (h, w), size)
 
 
-def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray) -> tuple[np.ndarray, float]:
-    """Depth prior files -> disparity [N, h, w] in the poses' scale, and the scale used."""
+def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: np.ndarray
+                     ) -> tuple[np.ndarray, float]:
+    """Depth prior files -> disparity [M, h, w] of the frames at ``positions`` (``ba_init``:
+    theirs) in the poses' scale, and the scale used (from the keyframes)."""
     import torch
     from wildpose.io.depth_prior import FileDepthPrior
 
     prior = FileDepthPrior(folder, pre, scale=scale)
     dummy = torch.zeros(1)
-    maps = []
-    for f in pose.frame_indices:
-        d = prior.depth(int(f), dummy)
+
+    def disparity(position: int) -> np.ndarray:
+        f = int(pose.frame_indices[position])
+        d = prior.depth(f, dummy)
         if d is None:
-            raise InputError(f"depth prior folder {folder} has no map for frame {int(f)}")
-        maps.append(d.numpy())
-    depth = np.stack(maps)
-    with np.errstate(divide="ignore"):
-        disp = np.where(depth > 0, 1.0 / np.maximum(depth, 1e-12), 0.0).astype(np.float32)
+            raise InputError(f"depth prior folder {folder} has no map for frame {f}")
+        d = d.numpy()
+        with np.errstate(divide="ignore"):
+            return np.where(d > 0, 1.0 / np.maximum(d, 1e-12), 0.0).astype(np.float32)
+
+    disp = np.stack([disparity(p) for p in positions])
     h8, w8 = ba_init.shape[1:]
     kf = pose.keyframe_indices
-    low = np.stack([cv2.resize(disp[k], (w8, h8), interpolation=cv2.INTER_NEAREST) for k in kf])
+    low = np.stack([cv2.resize(disparity(k), (w8, h8), interpolation=cv2.INTER_NEAREST) for k in kf])
     s = align_prior_scale(low, pose.keyframe_disps, pose.static_prob[kf])
     disp *= s
     # Pixels without a prior take the BA-propagated disparity.
@@ -311,15 +327,22 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     pose = read_pose_outputs(folder)
     run_info = _read_run_info(folder)
     pre = _preprocessor(pose, run_info)
-    rgb = _read_frames(pose, run_info, frames, pre)
+    sel = np.arange(0, len(pose.frame_indices), cfg.every)
+    if len(sel) < 2:
+        raise InputError(f"depth for every {cfg.every}th of the pose folder's "
+                         f"{len(pose.frame_indices)} frames leaves {len(sel)}; the depth stage "
+                         "needs at least 2")
+    rgb = _read_frames(pose, run_info, frames, pre, sel)
     n = len(rgb)
     h8, w8 = pose.static_prob.shape[1:]
     K8 = scale_intrinsics(pose.intrinsics, pose.image_size, (h8, w8))
-    ba_init = propagate_keyframe_disparity(pose.keyframe_disps, pose.keyframe_indices, pose.c2w, K8)
+    ba_init = propagate_keyframe_disparity(pose.keyframe_disps, pose.keyframe_indices, pose.c2w,
+                                           K8, positions=sel)
     prior_scale = None
     init = ba_init
     if depth_prior is not None:
-        init, prior_scale = _prior_disparity(depth_prior, depth_scale, pose, pre, ba_init)
+        init, prior_scale = _prior_disparity(depth_prior, depth_scale, pose, pre, ba_init, sel)
+    c2w, static_prob, frame_indices = pose.c2w[sel], pose.static_prob[sel], pose.frame_indices[sel]
     t_read = time.perf_counter() - t0
 
     total = cfg.cvd.stage1_iters + cfg.cvd.stage2_iters
@@ -327,28 +350,28 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
               "consistent depth") as bar:
         rgb_d, K_d = depth_stage_frames(rgb, pose.intrinsics, pre)
         cvd_cfg = cfg.cvd if depth_prior is None else replace(cfg.cvd, w_normal=cfg.prior_w_normal)
-        res = optimize_depth(rgb_d, pose.c2w, K_d, init, pose.static_prob, cvd_cfg,
+        res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cvd_cfg,
                              progress=bar.update)
     depth, unc, Kd = res.depth, res.uncertainty, res.intrinsics
     hd, wd = depth.shape[1:]
     small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in rgb_d])
     static = np.stack([cv2.resize(p, (wd, hd), interpolation=cv2.INTER_LINEAR)
-                       for p in pose.static_prob]) > cfg.static_threshold
-    names = [f"{int(f):06d}" for f in pose.frame_indices]
+                       for p in static_prob]) > cfg.static_threshold
+    names = [f"{int(f):06d}" for f in frame_indices]
 
     t1 = time.perf_counter()
     tmp = Path(tempfile.mkdtemp(prefix=".depth-partial-", dir=folder))
     summary: dict = {}
     try:
         with _bar(progress, 4, "fusion and export") as bar:
-            write_depth_npz(tmp / "depth.npz", depth, unc, pose.frame_indices, Kd)
+            write_depth_npz(tmp / "depth.npz", depth, unc, frame_indices, Kd)
             over = sum(write_depth_png(tmp / "depth" / f"{nm}.png", d) for nm, d in zip(names, depth))
-            cloud = fuse_points(depth, small, pose.c2w, Kd, static, unc, cfg.fusion)
+            cloud = fuse_points(depth, small, c2w, Kd, static, unc, cfg.fusion)
             write_ply_points(tmp / "points.ply", cloud)
             bar.update()
             n_tri = 0
             if cfg.mesh:
-                mesh = tsdf_mesh(depth, small, pose.c2w, Kd, static, cfg.fusion)
+                mesh = tsdf_mesh(depth, small, c2w, Kd, static, cfg.fusion)
                 n_tri = len(mesh.triangles)
                 for fmt in cfg.mesh_formats:
                     write_mesh(tmp / f"mesh.{fmt}", mesh)
@@ -360,13 +383,13 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                             raise OSError(f"OpenCV could not write {p}")
             size = tuple(int(s) for s in pose.image_size)
             if "colmap" in cfg.exports:
-                write_colmap_text(tmp / "sparse" / "0", pose.c2w, pose.intrinsics, size,
+                write_colmap_text(tmp / "sparse" / "0", c2w, pose.intrinsics, size,
                                   [f"{nm}.jpg" for nm in names], cloud)
             if "exr" in cfg.exports:
                 for nm, d in zip(names, depth):
                     write_depth_exr(tmp / "depth_exr" / f"{nm}.exr", d)
             if "nerfstudio" in cfg.exports:
-                write_transforms_json(tmp / "transforms.json", pose.c2w, pose.intrinsics, size,
+                write_transforms_json(tmp / "transforms.json", c2w, pose.intrinsics, size,
                                       [f"images/{nm}.jpg" for nm in names],
                                       [f"depth/{nm}.png" for nm in names])
             bar.update()
@@ -374,7 +397,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                 write_preview_video(tmp / "preview.mp4", small, depth, ~static)
             bar.update()
         summary = {
-            "frames": n, "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
+            "frames": n, "every": cfg.every, "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
             "init": "depth prior" if depth_prior is not None else "BA keyframe disparity",
             "depth_prior": None if depth_prior is None else str(depth_prior),
             "prior_scale_to_poses": prior_scale, "points": len(cloud), "mesh_triangles": n_tri,
