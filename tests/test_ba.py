@@ -228,3 +228,27 @@ def test_bad_input_names_the_tensor(mutate, name):
     mutate(args)
     with pytest.raises(InputError, match=f"`{name}`"):
         bundle_adjust(**args)
+
+
+def test_edges_linearised_in_chunks_give_the_same_step_and_gradients(monkeypatch):
+    # A global BA linearises its edges a chunk at a time (bounded memory); the step and
+    # its gradients must not depend on the chunking.
+    import wildpose.ba.solver as solver
+
+    pb = make_problem(8, 30, seed=17)
+    p0, d0 = pb.perturbed(seed=3)
+    weights = torch.ones_like(pb.targets).requires_grad_()
+    eta = torch.full_like(pb.disps, 1e-4)
+
+    def step():
+        p, d = bundle_adjust(p0, d0, pb.intrinsics, pb.targets, weights, eta, pb.ii, pb.jj,
+                             t0=1, config=BAConfig(iterations=2))
+        (grad,) = torch.autograd.grad(p.sum() + d.sum(), weights)
+        return p, d, grad
+
+    whole = step()
+    hw = pb.disps.shape[1] * pb.disps.shape[2]
+    monkeypatch.setattr(solver, "_CHUNK_ELEMENTS", 2 * hw * 7)  # 7 edges a chunk
+    assert len(solver._chunks(30, hw)) == 5
+    for a, b in zip(whole, step()):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)

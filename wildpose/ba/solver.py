@@ -163,6 +163,55 @@ def _edge_groups(ii: Tensor, n: int) -> tuple[Tensor, list[tuple[Tensor, int, in
     return order, groups
 
 
+# Edges linearised together. The per-edge Jacobian maps ([E, 6, 2hw] floats, several of
+# them at once) are the largest temporaries of a step; built one chunk at a time, a global
+# BA over thousands of edges holds only the reduced terms of all of them (Bj: [E, 6, hw]).
+# A window BA (up to ~170 edges at 1/8 of 384x512) is one chunk. Smaller chunks were
+# measured slower on CPU (more, smaller products), not faster.
+_CHUNK_ELEMENTS = 1 << 20
+
+
+def _chunks(ne: int, hw: int) -> list[slice]:
+    size = max(1, _CHUNK_ELEMENTS // (2 * hw))
+    return [slice(s, min(s + size, ne)) for s in range(0, ne, size)] or [slice(0, 0)]
+
+
+def _linearise(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, cfg: BAConfig):
+    """Per-edge terms of the normal equations for a chunk of edges: Hjj [E, 6, 6], vj [E, 6],
+    the adjoints [E, 6, 6] that give the i-blocks (Ji = -Jj adj), and, unless motion_only
+    (then None), the disparity terms Ce, ge [E, hw] and the coupling Bj [E, 6, hw] of the
+    target pose with the source disparities."""
+    ne = ii.shape[0]
+    hw = disps.shape[1] * disps.shape[2]
+    proj = projective_transform(poses, disps, intrinsics, ii, jj, jacobians=True,
+                                min_depth=cfg.min_depth)
+    r = targets - proj.coords  # [E, h, w, 2]
+    wt = weights * proj.valid[..., None] * cfg.weight_scale
+    if cfg.robust != "none":
+        wt = wt * robust_weights(r, cfg.robust, cfg.robust_scale)
+    # Channel-first [E, ., 2hw] (u rows, then v rows), as the Jacobians come: every product
+    # below is a contiguous row operation or a batched matmul reducing over pixels.
+    r = r.permute(0, 3, 1, 2).reshape(ne, 2 * hw, 1)
+    wt = wt.permute(0, 3, 1, 2).reshape(ne, 1, 2 * hw)
+    Jj = proj.Jj.reshape(ne, 6, 2 * hw)
+    wJj = Jj * wt
+    Hjj = wJj @ Jj.transpose(1, 2)
+    vj = (wJj @ r)[..., 0]
+    if motion_only:
+        return Hjj, vj, proj.adj, None, None, None
+    Jd = proj.Jd.reshape(ne, 1, 2 * hw)
+    wJd = wt * Jd
+    Ce = _sum_xy((wJd * Jd).reshape(ne, 2, hw), dim=1)
+    ge = _sum_xy((wJd * r.reshape(ne, 1, 2 * hw)).reshape(ne, 2, hw), dim=1)
+    Bj = _sum_xy((wJj * Jd).reshape(ne, 6, 2, hw), dim=2)
+    return Hjj, vj, proj.adj, Ce, ge, Bj
+
+
+def _joined(parts: tuple) -> Tensor | None:
+    if parts[0] is None:
+        return None
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
 def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, groups, t0,
                        prior, prior_mask, motion_only, cfg: BAConfig):
     """One damped Gauss-Newton step; edges come ordered as :func:`_edge_groups` says."""
@@ -181,24 +230,10 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
     pvar = torch.full((n,), -1, dtype=torch.long, device=dev)
     pvar[pose_ids] = torch.arange(num_p, device=dev)
 
-    proj = projective_transform(poses, disps, intrinsics, ii, jj, jacobians=True,
-                                min_depth=cfg.min_depth)
-    r = targets - proj.coords  # [E, h, w, 2]
-    wt = weights * proj.valid[..., None] * cfg.weight_scale
-    if cfg.robust != "none":
-        wt = wt * robust_weights(r, cfg.robust, cfg.robust_scale)
-    # Channel-first [E, ., 2hw] (u rows, then v rows), as the Jacobians come: every product
-    # below is a contiguous row operation or a batched matmul reducing over pixels.
-    r = r.permute(0, 3, 1, 2).reshape(ne, 2 * hw, 1)
-    wt = wt.permute(0, 3, 1, 2).reshape(ne, 1, 2 * hw)
-    Jj = proj.Jj.reshape(ne, 6, 2 * hw)
-    Jd = proj.Jd.reshape(ne, 1, 2 * hw)
-    adj = proj.adj  # Ji = -Jj adj, so every i-block follows from the j-block per edge.
-    adjT = adj.transpose(1, 2)
-
-    wJj = Jj * wt
-    Hjj = wJj @ Jj.transpose(1, 2)  # [E, 6, 6]
-    vj = (wJj @ r)[..., 0]  # [E, 6]
+    lin = [_linearise(poses, disps, intrinsics, targets[c], weights[c], ii[c], jj[c],
+                      motion_only, cfg) for c in _chunks(ne, hw)]
+    Hjj, vj, adj, Ce, ge, Bj = (_joined(parts) for parts in zip(*lin))
+    adjT = adj.transpose(1, 2)  # Ji = -Jj adj, so every i-block follows from the j-block per edge.
     Hij = -adjT @ Hjj
     Hii = -Hij @ adj
     vi = -(adjT @ vj[..., None])[..., 0]
@@ -211,10 +246,6 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
     vvec = [vi, vj]
 
     if not motion_only:
-        wJd = wt * Jd  # [E, 1, 2hw]
-        Ce = _sum_xy((wJd * Jd).reshape(ne, 2, hw), dim=1)  # [E, hw]
-        ge = _sum_xy((wJd * r.reshape(ne, 1, 2 * hw)).reshape(ne, 2, hw), dim=1)
-        Bj = _sum_xy((wJj * Jd).reshape(ne, 6, 2, hw), dim=2)  # [E, 6, hw]
         Bi = -adjT @ Bj
         # Disparity variables are the frames that are the source of an edge, eliminated
         # group by group (frames with equal out-degree, see _edge_groups).
