@@ -219,7 +219,7 @@ def test_depth_every_kth_frame_keeps_their_poses(shared_data, tmp_path):
     cfg = replace(FAST, every=3, mesh=False)
     summary = run_depth(folder, config=cfg, progress=False)
     sel = np.arange(0, N, 3)
-    assert summary["frames"] == len(sel) and summary["every"] == 3
+    assert summary["frames"] == len(sel) and summary["every"] == 3 and summary["pose_frames"] == N
     with np.load(folder / "depth.npz") as d:
         assert list(d["frame_indices"]) == list(idx[sel])
         depth = d["depth"]

@@ -93,7 +93,9 @@ def main(argv=None) -> int:
         print(f"wp-depth: error: {e}", file=sys.stderr)
         return 2
     tm = summary["timings_s"]
-    print(f"wp-depth: {summary['frames']} frames, depth {summary['depth_size'][1]}x"
+    every = (f" (1 in {summary['every']} of {summary['pose_frames']} tracked)"
+             if summary["every"] > 1 else "")
+    print(f"wp-depth: {summary['frames']} frames{every}, depth {summary['depth_size'][1]}x"
           f"{summary['depth_size'][0]}, {summary['points']} points, {summary['mesh_triangles']} "
           f"mesh triangles; depth stage {tm['total']:.1f} s (CVD {tm['cvd']:.1f} s), total "
           f"{time.perf_counter() - t:.1f} s -> {out}", file=sys.stderr)

@@ -329,9 +329,9 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     pre = _preprocessor(pose, run_info)
     sel = np.arange(0, len(pose.frame_indices), cfg.every)
     if len(sel) < 2:
-        raise InputError(f"depth for every {cfg.every}th of the pose folder's "
+        raise InputError(f"depth for 1 in {cfg.every} of the pose folder's "
                          f"{len(pose.frame_indices)} frames leaves {len(sel)}; the depth stage "
-                         "needs at least 2")
+                         "needs at least 2 (lower --depth-every)")
     rgb = _read_frames(pose, run_info, frames, pre, sel)
     n = len(rgb)
     h8, w8 = pose.static_prob.shape[1:]
@@ -397,7 +397,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                 write_preview_video(tmp / "preview.mp4", small, depth, ~static)
             bar.update()
         summary = {
-            "frames": n, "every": cfg.every, "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
+            "frames": n, "every": cfg.every, "pose_frames": len(pose.frame_indices), "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
             "init": "depth prior" if depth_prior is not None else "BA keyframe disparity",
             "depth_prior": None if depth_prior is None else str(depth_prior),
             "prior_scale_to_poses": prior_scale, "points": len(cloud), "mesh_triangles": n_tri,
