@@ -147,3 +147,24 @@ def test_learned_frontend_runs_through_wp_pose(tmp_path):
     assert poses["c2w"].shape == (30, 4, 4) and np.isfinite(poses["c2w"]).all()
     assert len(poses["keyframe_indices"]) >= 2
     assert np.load(out / "edges.npz")["masks"].shape[0] > 0
+
+
+def test_keyframes_the_corners_cannot_place_raise_a_warning(caplog):
+    # When the corners tracked from the previous keyframe never determine the new one's
+    # pose (consecutive views barely overlap, e.g. a high --stride), the run says so.
+    from wildpose.tracker.two_view import TwoViewConfig
+
+    seq = generate(SceneConfig(height=120, width=160, frames=240, motion="handheld", dynamic=0,
+                               seed=1))
+    frames = frames_from_arrays(seq.rgb[::8])
+    calib = Calibration(np.asarray(seq.intrinsics, dtype=np.float64))
+    with caplog.at_level(logging.WARNING):
+        res, _ = estimate_poses(frames, calib, progress=False)
+    assert res.counts["placed_by_corners"] >= 10
+    assert "barely overlap" not in caplog.text
+    cfg = PoseConfig()
+    cfg.tracker.two_view = TwoViewConfig(min_inliers=10 ** 6)  # no placement ever succeeds
+    with caplog.at_level(logging.WARNING):
+        res, _ = estimate_poses(frames, calib, cfg, progress=False)
+    assert res.counts["placed_by_motion_model"] >= 10 and "placed_by_corners" not in res.counts
+    assert "barely overlap" in caplog.text

@@ -168,12 +168,26 @@ class Tracker:
             log.warning("the camera never moved enough to make a second keyframe: every pose is "
                         "the identity")
         else:
+            self._warn_if_views_barely_overlap()
             first, second = self.cfg.final_iters
             self._global_ba(first, use_prior=False, with_loops=True)
             self._global_ba(second, use_prior=False, with_loops=True)
         with self._timer("filler"):
             filled = fill_trajectory(self, frames_again, static)
         return self._result(*filled)
+
+    def _warn_if_views_barely_overlap(self):
+        """Most new keyframes placed by the motion model means the corners tracked from the
+        previous keyframe did not determine the pose: consecutive frames barely overlap.
+        Measured: hololens-000 at stride 10, 29 of 29; every frame, 3 of 343; KITTI 0 of 20."""
+        guessed = self.counts.get("placed_by_motion_model", 0)
+        placed = guessed + self.counts.get("placed_by_corners", 0)
+        if guessed >= 10 and guessed > placed / 2:
+            log.warning("%d of %d new keyframes could not be placed from corners tracked in the "
+                        "previous one: consecutive frames barely overlap (fast motion, or too "
+                        "high a --stride), so expect poor poses. Track more frames (a lower "
+                        "--stride); wp-depth --depth-every K still limits depth to every K-th "
+                        "frame.", guessed, placed)
 
     # ------------------------------------------------------------------ keyframes
     def _add_keyframe(self, frame_index, timestamp, image):
@@ -208,6 +222,8 @@ class Tracker:
         store = self.store
         if self.initialized and view is not None and self._newest_view is not None:
             rel = self.locator.locate(self._newest_view, store.disps[-1].numpy(), view)
+            key = "placed_by_corners" if rel is not None else "placed_by_motion_model"
+            self.counts[key] = self.counts.get(key, 0) + 1
             if rel is not None:
                 M = torch.eye(4, dtype=torch.float64)
                 M[:3, :3] = torch.from_numpy(rel[0])
