@@ -259,10 +259,12 @@ def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: n
         with np.errstate(divide="ignore"):
             return np.where(d > 0, 1.0 / np.maximum(d, 1e-12), 0.0).astype(np.float32)
 
-    disp = np.stack([disparity(p) for p in positions])
+    # The scale comes from the keyframes (they carry the BA disparities), whether or not
+    # they are among the positions; their maps are read again for that, at 1/8 resolution.
     h8, w8 = ba_init.shape[1:]
     kf = pose.keyframe_indices
     low = np.stack([cv2.resize(disparity(k), (w8, h8), interpolation=cv2.INTER_NEAREST) for k in kf])
+    disp = np.stack([disparity(p) for p in positions])
     s = align_prior_scale(low, pose.keyframe_disps, pose.static_prob[kf])
     disp *= s
     # Pixels without a prior take the BA-propagated disparity.
@@ -397,7 +399,8 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                 write_preview_video(tmp / "preview.mp4", small, depth, ~static)
             bar.update()
         summary = {
-            "frames": n, "every": cfg.every, "pose_frames": len(pose.frame_indices), "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
+            "frames": n, "every": cfg.every, "pose_frames": len(pose.frame_indices),
+            "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
             "init": "depth prior" if depth_prior is not None else "BA keyframe disparity",
             "depth_prior": None if depth_prior is None else str(depth_prior),
             "prior_scale_to_poses": prior_scale, "points": len(cloud), "mesh_triangles": n_tri,
