@@ -128,6 +128,11 @@ def test_metric_prior_is_aligned_to_the_pose_scale(shared_data, tmp_path):
                            exports=(), preview=False)
     summary = run_depth(folder, depth_prior=prior, config=cfg, progress=False)
     assert summary["prior_scale_to_poses"] == pytest.approx(2.0, rel=0.1)
+    # Depth for a subset: the scale still comes from all keyframes (2, 4, 8 are not in it).
+    summary = run_depth(folder, depth_prior=prior, config=replace(cfg, every=3), overwrite=True,
+                        progress=False)
+    assert summary["frames"] == 4
+    assert summary["prior_scale_to_poses"] == pytest.approx(2.0, rel=0.1)
 
 
 def test_full_disk_leaves_the_folder_unchanged(shared_data, tmp_path, monkeypatch):
