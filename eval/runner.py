@@ -4,7 +4,7 @@ The pose and depth pipelines are looked up at run time (``importlib``), so this 
 imports before they exist; tests inject a function instead. Hooks:
 
 - :data:`POSE_PIPELINE` = ``"wildpose.pipeline:run_pose"``
-- :data:`DEPTH_PIPELINE` = ``"videodepth.pipeline:run_depth"``
+- :data:`DEPTH_PIPELINE` = ``"videodepth.pipeline:run_video_depth"`` (pose stage, then depth)
 
 Both are called as ``fn(frames, intrinsics, out_dir, *, timestamps, distortion, config,
 overwrite) -> Path`` and must write the folder format read by :func:`eval.io.read_prediction`.
@@ -43,7 +43,7 @@ __all__ = [
 ]
 
 POSE_PIPELINE = "wildpose.pipeline:run_pose"
-DEPTH_PIPELINE = "videodepth.pipeline:run_depth"
+DEPTH_PIPELINE = "videodepth.pipeline:run_video_depth"
 
 Pipeline = Callable[..., Path]
 

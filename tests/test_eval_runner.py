@@ -167,3 +167,27 @@ def test_bad_predictions_name_file_and_reason(tmp_path):
     _write_pred(tmp_path / "deep" / "rgbd_bonn_balloon", seq.gt_c2w, seq.timestamps, depth=np.ones((5, 24, 32)))
     with pytest.raises(InputError, match=r"depth.npz: frame_indices 0..4 fall outside the 2 frames"):
         run_depth_benchmark(load_protocol("bonn_depth"), root, tmp_path / "r7", pred_dir=tmp_path / "deep", **kw)
+
+
+def test_depth_benchmark_runs_the_default_pipeline(tmp_path, capsys):
+    # wp-eval depth without --pred runs pose and depth stages (videodepth.pipeline:
+    # run_video_depth) on the protocol's frames; --config maps onto their settings.
+    from wildpose.synth import SceneConfig, generate
+    from wildpose.synth import write_tum as write_scene
+
+    seq = generate(SceneConfig(height=480, width=640, frames=16, motion="handheld", dynamic=1,
+                               seed=1))
+    write_scene(seq, tmp_path / "bonn" / "rgbd_bonn_balloon", video=False)
+    fast = tmp_path / "fast.yaml"
+    fast.write_text("pose: {tracker: {warmup: 4}}\n"
+                    "depth: {cvd: {stage1_iters: 10, stage2_iters: 5}, mesh: false, "
+                    "preview: false, exports: []}\n")
+    args = ["depth", "--dataset", "bonn", "--root", str(tmp_path / "bonn"), "--stride", "2",
+            "--sequences", "rgbd_bonn_balloon", "--config", str(fast)]
+    assert main(args + ["--out", str(tmp_path / "r")]) == 0
+    row = _rows(tmp_path / "r" / "per_sequence.csv")[0]
+    assert int(row["frames"]) == 8 and float(row["coverage"]) == 1.0
+    assert 0 < float(row["abs_rel"]) < 1 and 0 < float(row["delta1"]) <= 1
+    fast.write_text("depth: {cvd: {stage_1_iters: 10}}\n")
+    assert main(args + ["--out", str(tmp_path / "r2")]) == 2
+    assert "unknown setting(s) stage_1_iters" in capsys.readouterr().err

@@ -208,3 +208,21 @@ def test_pose_result_errors(tmp_path):
     with pytest.raises(InputError, match="frame 1: expected \\[60, 80\\] bool"):
         with OutputFolder(tmp_path / "out") as tmp:
             write_pose_outputs(tmp, wrong)
+
+
+def test_configs_from_mappings_nest_and_name_unknown_keys():
+    from wildpose.errors import InputError
+    from wildpose.io.config import config_from_mapping
+    from wildpose.pipeline import PoseConfig
+
+    cfg = config_from_mapping(PoseConfig, {"tracker": {"final_iters": [3, 4], "two_view": {
+        "min_inliers": 50}, "frontend_ba": {"iterations": 2}}, "dis": {"preset": "fast"}})
+    assert cfg.tracker.final_iters == (3, 4) and cfg.tracker.two_view.min_inliers == 50
+    assert cfg.tracker.frontend_ba.iterations == 2 and cfg.dis.preset == "fast"
+    assert cfg.tracker.window == PoseConfig().tracker.window  # the rest keeps its defaults
+    assert config_from_mapping(PoseConfig, {"tracker": {"two_view": None}}).tracker.two_view is None
+    assert config_from_mapping(PoseConfig, cfg) is cfg
+    with pytest.raises(InputError, match=r"config\.tracker: unknown setting\(s\) windw"):
+        config_from_mapping(PoseConfig, {"tracker": {"windw": 3}})
+    with pytest.raises(InputError, match="must be a mapping"):
+        config_from_mapping(PoseConfig, [1, 2])

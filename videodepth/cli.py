@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import time
@@ -17,7 +18,7 @@ from wildpose.errors import WildPoseError
 from wildpose.runtime import tune_allocator
 
 from .cvd import CVDConfig
-from .pipeline import DepthStageConfig, run_depth
+from .pipeline import DepthStageConfig, VideoDepthConfig, run_depth, run_video_depth
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -50,14 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _example(out: Path, args, progress: bool) -> tuple:
-    """A generated dynamic scene through the pose stage; returns (pose folder, frames)."""
-    from wildpose.pipeline import run_pose
+def _example_scene():
+    """A generated dynamic scene: (frames [N, H, W, 3] uint8, intrinsics [4])."""
     from wildpose.synth import SceneConfig, generate
 
     seq = generate(SceneConfig(height=240, width=320, frames=40, dynamic=2, seed=0))
-    run_pose(list(seq.rgb), seq.intrinsics, out, overwrite=args.overwrite, progress=progress)
-    return out, seq.rgb
+    return seq.rgb, seq.intrinsics
 
 
 def main(argv=None) -> int:
@@ -73,22 +72,24 @@ def main(argv=None) -> int:
                                exports=args.export, preview=not args.no_preview,
                                every=args.depth_every)
         t = time.perf_counter()
-        frames = None
+        prior = dict(depth_prior=args.depth_prior, depth_scale=args.depth_scale)
         if args.pose_dir:
             out = Path(args.pose_dir)
-        elif args.example or not args.input:
-            out, frames = _example(Path(args.out or "wp_example"), args, progress)
+            summary = run_depth(out, None, config=cfg, overwrite=args.overwrite,
+                                progress=progress, **prior)
         else:
             from wildpose.cli.pose import calibration, open_input, pose_config
-            from wildpose.pipeline import run_pose
+            from wildpose.pipeline import PoseConfig
 
-            out = Path(args.out or f"{Path(args.input).with_suffix('')}_wildpose")
-            run_pose(open_input(args), calibration(args), out, config=pose_config(args),
-                     overwrite=args.overwrite, depth_prior=args.depth_prior,
-                     depth_scale=args.depth_scale, progress=progress)
-        summary = run_depth(out, frames, depth_prior=args.depth_prior,
-                            depth_scale=args.depth_scale, config=cfg, overwrite=args.overwrite,
-                            progress=progress)
+            if args.example or not args.input:
+                (frames, intrinsics), pose_cfg = _example_scene(), PoseConfig()
+                out = Path(args.out or "wp_example")
+            else:
+                frames, intrinsics, pose_cfg = open_input(args), calibration(args), pose_config(args)
+                out = Path(args.out or f"{Path(args.input).with_suffix('')}_wildpose")
+            run_video_depth(frames, intrinsics, out, config=VideoDepthConfig(pose_cfg, cfg),
+                            overwrite=args.overwrite, progress=progress, **prior)
+            summary = json.loads((out / "depth_run.json").read_text())
     except (WildPoseError, OSError, ImportError) as e:
         print(f"wp-depth: error: {e}", file=sys.stderr)
         return 2

@@ -36,16 +36,19 @@ import numpy as np
 from scipy import ndimage
 
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
+from wildpose.io.config import config_from_mapping
+from wildpose.io.frames import FrameSource
+from wildpose.io.atomic import atomic_path, atomic_write_text
+from wildpose.pipeline import PoseConfig, run_pose
 
 from .cvd import CVDConfig, _windows, align_prior_scale, optimize_depth, scale_intrinsics
 from .export import (openexr, write_colmap_text, write_depth_exr, write_depth_npz,
                      write_depth_png, write_mesh, write_ply_points, write_preview_video,
                      write_transforms_json)
-from wildpose.io.atomic import atomic_path, atomic_write_text
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
 
-__all__ = ["DepthStageConfig", "run_depth", "propagate_keyframe_disparity", "depth_stage_frames",
-           "DEPTH_OUTPUTS"]
+__all__ = ["DepthStageConfig", "VideoDepthConfig", "run_depth", "run_video_depth",
+           "propagate_keyframe_disparity", "depth_stage_frames", "DEPTH_OUTPUTS"]
 
 # Everything the depth stage adds to a pose folder (files and folders).
 DEPTH_OUTPUTS = ("depth.npz", "depth", "points.ply", "mesh.ply", "mesh.obj", "mesh.glb",
@@ -415,3 +418,43 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return summary
+
+
+# ----------------------------------------------------------------------------- both stages
+@dataclass
+class VideoDepthConfig:
+    """Settings of :func:`run_video_depth`: the pose stage's and the depth stage's."""
+
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    depth: DepthStageConfig = field(default_factory=DepthStageConfig)
+
+
+def run_video_depth(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,
+                    config: VideoDepthConfig | dict | None = None, overwrite: bool = False,
+                    depth_prior: str | Path | None = None, depth_scale: float | None = None,
+                    progress: bool = True) -> Path:
+    """Pose stage, then depth stage, into one folder: what ``wp-depth VIDEO`` runs, with the
+    pipeline signature of ``wp-eval`` (:mod:`eval.runner`).
+
+    Args:
+        frames: a video / image-folder / TUM-folder path, a frame source, or RGB uint8 images
+            ``[H, W, 3]`` (an array, a list or any iterable; read into memory, since the
+            depth stage reads the frames a second time).
+        intrinsics, timestamps, distortion, depth_prior, depth_scale: as for
+            :func:`wildpose.pipeline.run_pose`.
+        config: a :class:`VideoDepthConfig`, or a mapping ``{"pose": {...}, "depth": {...}}``
+            of their fields (``wp-eval --config``).
+    Returns:
+        ``out_dir``.
+    """
+    cfg = config_from_mapping(VideoDepthConfig, config)
+    out_dir = Path(out_dir)
+    if not isinstance(frames, (str, Path, FrameSource, np.ndarray)):
+        frames = np.stack(list(frames)) if frames is not None else frames
+    run_pose(frames, intrinsics, out_dir, timestamps=timestamps, distortion=distortion,
+             config=cfg.pose, overwrite=overwrite, depth_prior=depth_prior,
+             depth_scale=depth_scale, progress=progress)
+    arrays = frames if isinstance(frames, np.ndarray) else None  # paths and sources: re-read
+    run_depth(out_dir, arrays, depth_prior=depth_prior, depth_scale=depth_scale,
+              config=cfg.depth, overwrite=overwrite, progress=progress)
+    return out_dir

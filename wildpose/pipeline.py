@@ -6,7 +6,7 @@ import logging
 import platform
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -19,6 +19,7 @@ from .frontend.base import DepthPrior, MotionMasker, UpdateOperator
 from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, ResidualMotionMasker
 from .io import (Calibration, FileDepthPrior, FrameSource, OutputFolder, PoseResult, Preprocessor,
                  frames_from_arrays, open_source, write_pose_outputs)
+from .io.config import config_from_mapping
 from .tracker.config import TrackerConfig
 from .tracker.tracker import Tracker, TrackResult
 
@@ -117,7 +118,7 @@ def _progress(enabled: bool, total: int, desc: str):
 
 
 def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,
-             config: PoseConfig | None = None, overwrite: bool = False,
+             config: PoseConfig | Mapping | None = None, overwrite: bool = False,
              depth_prior: str | Path | DepthPrior | None = None,
              depth_scale: float | None = None, progress: bool = True) -> Path:
     """Estimate poses and motion masks for a video and write the pose-stage folder.
@@ -129,6 +130,8 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
         out_dir: output folder (written atomically; refused if it exists unless overwrite).
         timestamps: per-frame seconds for image inputs (default: indices).
         distortion: OpenCV coefficients (k1 k2 p1 p2 [k3]); frames are undistorted.
+        config: a :class:`PoseConfig`, or a mapping of its fields (nested mappings for
+            ``tracker``, ``dis``, ``mask``), e.g. from ``wp-eval --config``.
         depth_prior: folder of per-frame depth maps (or a DepthPrior).
     Returns:
         The output folder.
@@ -137,7 +140,7 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
     if out_dir.exists() and not overwrite:
         raise OutputExistsError(f"output folder {out_dir} exists; choose another path or "
                                 "pass overwrite (--overwrite)")
-    cfg = config or PoseConfig()
+    cfg = config_from_mapping(PoseConfig, config)
     source = _as_source(frames, timestamps)
     calib = intrinsics if isinstance(intrinsics, Calibration) else Calibration(
         np.asarray(intrinsics, dtype=np.float64).reshape(-1),
