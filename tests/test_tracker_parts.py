@@ -269,3 +269,15 @@ def test_removed_keyframes_leave_nothing_in_the_edge_cache():
     for op, mk in tracker.pair_state.values():
         for t in (*op.values(), *mk.values()):
             assert t.untyped_storage().nbytes() == t.numel() * t.element_size()
+
+
+def test_a_refinement_stays_only_if_no_keyframe_agrees_worse():
+    from wildpose.tracker.filler import keeps_refinement
+
+    inf = float("inf")
+    # frame 0: better against one keyframe, worse against the other; frame 1: better and
+    # equal; frame 2: no overlap either way; frame 3: loses the overlap it had.
+    interpolated = torch.tensor([0.05, 0.02, 0.04, 0.03, inf, inf, 0.03])
+    refined = torch.tensor([0.03, 0.025, 0.03, 0.03, inf, inf, inf])
+    frame = torch.tensor([0, 0, 1, 1, 2, 2, 3])
+    assert keeps_refinement(interpolated, refined, frame, 4).tolist() == [False, True, True, False]

@@ -77,10 +77,10 @@ class TrackerConfig:
     IoU 0.610 -> 0.598; BENCHMARKS.md)."""
     filler_iters: int = 4
     """Motion-only BA rounds that refine each non-keyframe from its interpolated pose; a
-    frame keeps the refined pose only if it agrees better with the neighbouring keyframes'
-    images (0: interpolation only). On KITTI the refinement everywhere gave 0.73 m,
-    interpolation 0.58, the choice 0.57; the generator's 8-keyframes-in-90 sequences need
-    the refinement (interpolation only: mask IoU 0.61 -> 0.37)."""
+    frame keeps the refined pose only if it agrees at least as well with each neighbouring
+    keyframe's image (0: interpolation only). On KITTI the refinement everywhere gave
+    0.73 m, interpolation 0.58, the choice 0.35; the generator's 8-keyframes-in-90
+    sequences need the refinement (interpolation only: mask IoU 0.61 -> 0.37)."""
     beta: float = 0.3
     two_view: TwoViewConfig | None = field(default_factory=TwoViewConfig)
     """Place each new keyframe by corners tracked from the newest one (None: constant

@@ -3,11 +3,12 @@
 Each non-keyframe starts from the SE3 interpolation of its neighbouring keyframes (by
 timestamp; past the last keyframe, the last two keyframes' motion continued) and is
 refined by motion-only BA on edges from those keyframes, whose disparities are known. The
-refined pose is kept only where it agrees better with the keyframes' images than the
-interpolation (median grey difference of the keyframes' cells where they land in the
-frame): flows from keyframes many frames away can pull a good interpolation off. The
-edges' motion masks at the kept poses, splatted to the frame where the observed flow
-lands, give its static probability.
+refined pose is kept only where it agrees at least as well as the interpolation with each
+of those keyframes' images (median grey difference of the keyframe's cells where they land
+in the frame): flows from keyframes many frames away, or a keyframe with wrong geometry,
+can pull a good interpolation off, and such a pose fits one keyframe at the other's
+expense. The edges' motion masks at the kept poses, splatted to the frame where the
+observed flow lands, give its static probability.
 """
 
 from __future__ import annotations
@@ -69,11 +70,17 @@ def photometric_error(thumb_i: Tensor, thumb_j: Tensor, coords: Tensor, valid: T
     return torch.where(enough & torch.isfinite(err), err, torch.full_like(err, float("inf")))
 
 
-def _frame_error(err: Tensor, frame: Tensor, n: int) -> Tensor:
-    """Mean over each target frame's edges of the per-edge errors [E] (frame [E] in 0..n-1)."""
-    total = torch.zeros(n, dtype=err.dtype).index_add_(0, frame, err)
-    count = torch.zeros(n, dtype=err.dtype).index_add_(0, frame, torch.ones_like(err))
-    return total / count.clamp(min=1)
+def keeps_refinement(err_interpolated: Tensor, err_refined: Tensor, frame: Tensor, n: int) -> Tensor:
+    """[n] bool: frame f keeps its refined pose when none of its edges (``frame`` [E] in
+    0..n-1) has a larger photometric error [E] at the refined pose than at the
+    interpolated one.
+
+    Measured on KITTI (51 frames, 14 keyframes): refining every frame gave 0.73 m ATE,
+    interpolation alone 0.58 m, the mean error over a frame's edges as the test 0.55 m,
+    this test 0.35 m. The mean let frame 47 keep a pose 2.85 m off that fitted keyframe 48
+    (itself about 0.9 m off) better and keyframe 40 worse."""
+    worse = (err_refined > err_interpolated).to(torch.float32)
+    return torch.zeros(n).index_add_(0, frame, worse) == 0
 
 
 def fill_trajectory(tracker, frames_again, static: bool):
@@ -162,10 +169,9 @@ def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
     op = tracker.operator.init_edges(fi, fj)
     mk = tracker.masker.init_edges(fi, fj)
 
-    def error():  # per frame, of the current poses
+    def error():  # per edge, of the current poses
         proj = projective_transform(poses, disps, store.intrinsics, ii, jj)
-        err = photometric_error(fi["thumb"], fj["thumb"], proj.coords, proj.valid)
-        return _frame_error(err, jj - nu, nbatch)
+        return photometric_error(fi["thumb"], fj["thumb"], proj.coords, proj.valid)
 
     def update():
         proj = projective_transform(poses, disps, store.intrinsics, ii, jj)
@@ -182,10 +188,9 @@ def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
                                  torch.ones_like(disps), ii, jj, t0=nu, motion_only=True,
                                  config=cfg.backend_ba)
     if cfg.filler_iters:
-        # The refinement stays only where it brought the keyframes' pixels closer to what
-        # the frame shows: flows from keyframes several frames away can pull a good
-        # interpolation off (KITTI: 0.73 m refined everywhere, 0.58 interpolated, 0.57 so).
-        refined = error() <= err_interpolated
+        # The refinement stays only where it brought no keyframe's pixels further from
+        # what the frame shows (see keeps_refinement).
+        refined = keeps_refinement(err_interpolated, error(), jj - nu, nbatch)
         poses = torch.cat([poses[:nu], torch.where(refined[:, None], poses[nu:], init)])
         tracker.counts["filler_refined"] = tracker.counts.get("filler_refined", 0) + int(refined.sum())
         tracker.counts["filler_interpolated"] = (tracker.counts.get("filler_interpolated", 0)
