@@ -35,6 +35,7 @@ from eval.metrics.masks import MaskScores, mask_scores
 from eval.metrics.trajectory import AteResult, RpeResult, associate, ate, ate_scale_normalised, rpe
 from eval.protocols import Protocol
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
+from wildpose.io.outputs import pose_preprocessor, read_pose_outputs
 
 __all__ = [
     "DEPTH_PIPELINE", "POSE_PIPELINE", "DepthSequenceResult", "PoseSequenceResult",
@@ -209,10 +210,11 @@ def evaluate_depth_prediction(seq: Sequence, pred: Prediction, config: DepthEval
     if fi.min() < 0 or fi.max() >= len(seq):
         raise InputError(f"{src}: frame_indices {fi.min()}..{fi.max()} fall outside the {len(seq)} "
                          f"frames of {seq.name!r} selected by the protocol (stride {config.stride})")
+    to_input = _depth_to_input(pred.folder)
     preds, gts = [], []
     for k, i in enumerate(fi):
         gt = seq.depth(int(i))
-        d = pred.depth[k]
+        d = to_input(pred.depth[k])
         if d.shape != gt.shape:
             d = cv2.resize(d, gt.shape[::-1], interpolation=cv2.INTER_LINEAR)
         preds.append(d)
@@ -223,6 +225,17 @@ def evaluate_depth_prediction(seq: Sequence, pred: Prediction, config: DepthEval
     source = seq.meta.get("source_indices", np.arange(len(seq)))  # index in the full sequence
     samples = [(int(source[fi[k]]), gt_stack[k], pred_stack[k]) for k in pick]
     return DepthSequenceResult(seq.name, protocol.column_of(seq.name), len(fi), metrics, samples)
+
+
+def _depth_to_input(folder: Path):
+    """Maps a depth map of ``folder`` onto the input frames' pixels. A wildpose folder's maps
+    cover the pose stage's working crop (resized, cropped to a multiple of 8, undistorted),
+    which its preprocessing inverts; other folders' maps are taken to cover the whole frame."""
+    try:
+        pose = read_pose_outputs(folder)
+    except MissingInputError:
+        return lambda depth: depth
+    return pose_preprocessor(pose).to_input_resolution
 
 
 def _prepare_out(out_dir: Path, overwrite: bool) -> Path:

@@ -191,3 +191,48 @@ def test_depth_benchmark_runs_the_default_pipeline(tmp_path, capsys):
     fast.write_text("depth: {cvd: {stage_1_iters: 10}}\n")
     assert main(args + ["--out", str(tmp_path / "r2")]) == 2
     assert "unknown setting(s) stage_1_iters" in capsys.readouterr().err
+
+
+def test_wildpose_depth_maps_are_brought_back_through_the_working_crop(tmp_path):
+    # A wildpose folder's depth covers the pose stage's working crop (here 32x56 of the
+    # 39x57 resized 48x70 input, top rows cropped), at half its resolution. Its true depth,
+    # so mapped, must score as exact; stretching the map over the whole frame would not.
+    import torch
+
+    from eval.metrics import depth_metrics
+    from wildpose.io import Calibration
+    from wildpose.io.outputs import OutputFolder, PoseResult, write_pose_outputs
+    from wildpose.io.preprocess import Preprocessor
+
+    n, size = 3, (48, 70)
+    pre = Preprocessor(Calibration([60.0, 60.0, 34.5, 23.5]), size, target_area=40 * 56)
+    assert pre.crop.top > 0 and pre.working_size == (32, 56)
+    v, u = np.mgrid[0:size[0], 0:size[1]].astype(np.float64)
+    # A bump in the middle, flat towards the borders that the crop removes.
+    bump = np.exp(-((u - 35) ** 2 / (2 * 8.0 ** 2) + (v - 24) ** 2 / (2 * 5.0 ** 2)))
+    gt_depth = np.stack([2.0 + (1.5 + 0.02 * i) * bump for i in range(21)])
+    root = tmp_path / "bonn"
+    write_tum_sequence(root / "rgbd_bonn_balloon", 21, depth=gt_depth, h=size[0], w=size[1])
+    seq = datasets.load("bonn", root, "balloon").subset(np.arange(0, 21, 10))  # stride 10
+    h, w = pre.working_size
+    k8 = (h // 8, w // 8)
+    result = PoseResult(
+        c2w=torch.from_numpy(seq.gt_c2w), frame_indices=np.arange(n), timestamps=seq.timestamps,
+        keyframe_indices=[0, n - 1], intrinsics=pre.intrinsics, intrinsics_input=pre.intrinsics_input,
+        image_size=(h, w), input_size=size, keyframe_disps=np.ones((2, *k8)),
+        static_prob=np.ones((n, *k8)), edge_ii=[0], edge_jj=[1], edge_masks=np.ones((1, *k8)),
+        dynamic_masks_input_res=np.zeros((n, *size), bool),
+        run_info={"preprocessing": pre.describe()})
+    folder = tmp_path / "pred" / "rgbd_bonn_balloon"
+    with OutputFolder(folder) as tmp:
+        write_pose_outputs(tmp, result)
+    stored = np.stack([seq.depth(i) for i in range(n)])
+    half = np.stack([cv2.resize(pre.depth(d), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+                     for d in stored])
+    np.savez(folder / "depth.npz", depth=half.astype(np.float32), frame_indices=np.arange(n))
+    out = run_depth_benchmark(load_protocol("bonn_depth"), root, tmp_path / "r", sequences=["balloon"],
+                              pred_dir=tmp_path / "pred")
+    row = _rows(out / "per_sequence.csv")[0]
+    assert float(row["abs_rel"]) < 0.005 and float(row["delta1"]) == 1.0
+    stretched = np.stack([cv2.resize(d, size[::-1], interpolation=cv2.INTER_LINEAR) for d in half])
+    assert depth_metrics(stretched, stored).abs_rel > 5 * float(row["abs_rel"])

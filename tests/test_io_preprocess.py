@@ -133,18 +133,21 @@ def _ramp(u, v):
 
 
 @pytest.mark.parametrize("dist", [None, [-0.25, 0.07, 0.001, 0.0005, 0.0]])
-@pytest.mark.parametrize("factor", [1, 8])
+@pytest.mark.parametrize("factor", [1, 8, 2.7])
 def test_to_input_resolution_is_aligned(dist, factor):
-    """A linear field sampled at the working (or 1/8) pixel centres comes back, at the input
-    pixels, as the same field (bilinear interpolation is exact for linear fields)."""
+    """A linear field sampled at the pixel centres of a map covering the working image (at
+    1, 1/8, or a non-integer 1/2.7 of its resolution, as the depth stage's maps can be) comes
+    back, at the input pixels, as the same field (bilinear interpolation is exact for linear
+    fields)."""
     size = (360, 540)
     calib = _calib(*size, dist)
     pre = Preprocessor(calib, size)
-    h, w = pre.working_size[0] // factor, pre.working_size[1] // factor
+    h, w = round(pre.working_size[0] / factor), round(pre.working_size[1] / factor)
+    fy, fx = pre.working_size[0] / h, pre.working_size[1] / w
     sy, sx = pre.scale
     top, left = pre.crop
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    u_w, v_w = (u + 0.5) * factor - 0.5, (v + 0.5) * factor - 0.5
+    u_w, v_w = (u + 0.5) * fx - 0.5, (v + 0.5) * fy - 0.5
     # Working pixel -> undistorted input pixel.
     u_in, v_in = (u_w + left + 0.5) / sx - 0.5, (v_w + top + 0.5) / sy - 0.5
     back = pre.to_input_resolution(_ramp(u_in, v_in).astype(np.float32))
@@ -156,8 +159,8 @@ def test_to_input_resolution_is_aligned(dist, factor):
         U, V = und[..., 0], und[..., 1]
     expected = _ramp(U, V)
     # Inside the part of the input that the map covers (away from the crop border).
-    inside = ((U > (left + factor) / sx) & (U < (left + w * factor - factor) / sx)
-              & (V > (top + factor) / sy) & (V < (top + h * factor - factor) / sy))
+    inside = ((U > (left + fx) / sx) & (U < (left + w * fx - fx) / sx)
+              & (V > (top + fy) / sy) & (V < (top + h * fy - fy) / sy))
     assert inside.mean() > (0.85 if dist is None else 0.6)
     np.testing.assert_allclose(back[inside], expected[inside], atol=2e-3)
 
@@ -177,8 +180,8 @@ def test_to_input_resolution_dtypes_and_errors():
     labels = np.arange(h // 8 * (w // 8), dtype=np.int64).reshape(h // 8, w // 8)
     out = pre.to_input_resolution(labels)
     assert out.dtype == np.int64 and set(np.unique(out)) <= set(labels.ravel())
-    with pytest.raises(InputError, match="integer factor"):
-        pre.to_input_resolution(np.zeros((h // 8 + 1, w // 8)))
+    with pytest.raises(InputError, match="2-D map"):
+        pre.to_input_resolution(np.zeros((2, h // 8, w // 8)))
     with pytest.raises(InputError, match="input image"):
         pre(np.zeros((10, 10, 3), np.uint8))
     with pytest.raises(InputError, match="principal point"):

@@ -25,10 +25,11 @@ from scipy.spatial.transform import Rotation
 
 from .atomic import atomic_open
 from ..errors import InputError, MissingInputError, OutputExistsError
-from .intrinsics import resize_intrinsics
+from .intrinsics import Calibration, resize_intrinsics
+from .preprocess import Preprocessor
 
 __all__ = ["OutputFolder", "PoseResult", "write_pose_outputs", "read_pose_outputs",
-           "write_tum", "read_tum", "save_npz", "save_png", "save_json", "plot_trajectory"]
+           "pose_preprocessor", "write_tum", "read_tum", "save_npz", "save_png", "save_json", "plot_trajectory"]
 
 # The tracker's maps are at 1/8 of the working resolution (docs/conventions.md).
 LOWRES_FACTOR = 8
@@ -351,7 +352,10 @@ def read_pose_outputs(folder: str | Path) -> PoseResult:
         poses = {n: p[n] for n in p.files}
         disps, static_prob = k["disps"], s["static_prob"]
         ii, jj, masks = e["ii"], e["jj"], e["masks"]
-    run_info = json.loads((folder / "run.json").read_text())
+    try:
+        run_info = json.loads((folder / "run.json").read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"{folder / 'run.json'} is not valid JSON: {e}") from e
 
     def dynamic_masks():
         for index in poses["frame_indices"].tolist():
@@ -365,6 +369,29 @@ def read_pose_outputs(folder: str | Path) -> PoseResult:
                       poses["keyframe_indices"], poses["intrinsics"], poses["intrinsics_input"],
                       tuple(poses["image_size"]), tuple(poses["input_size"]), disps,
                       static_prob, ii, jj, masks, dynamic_masks(), run_info)
+
+
+def pose_preprocessor(pose: PoseResult) -> Preprocessor:
+    """The pose stage's :class:`Preprocessor`, rebuilt from a folder read by
+    :func:`read_pose_outputs` and checked against its working size and intrinsics; its
+    ``to_input_resolution`` brings the folder's maps (and the depth stage's) onto the input
+    frames' pixels.
+
+    Raises:
+        InputError: run.json's preprocessing does not reproduce the folder's intrinsics.
+    """
+    prep = pose.run_info.get("preprocessing", {})
+    dist = prep.get("distortion")
+    calib = Calibration(pose.intrinsics_input, None if dist is None else np.asarray(dist))
+    resized = prep.get("resized_size")
+    area = int(resized[0] * resized[1]) if resized else int(np.prod(pose.image_size))
+    for multiple in (8, 16):
+        pre = Preprocessor(calib, pose.input_size, target_area=area, multiple=multiple)
+        if tuple(pre.working_size) == tuple(pose.image_size) and \
+                np.allclose(pre.intrinsics, pose.intrinsics, rtol=1e-6, atol=1e-6):
+            return pre
+    raise InputError(f"cannot reproduce the pose stage's preprocessing (working size "
+                     f"{pose.image_size}, intrinsics {pose.intrinsics.tolist()}) from run.json")
 
 
 def _np(x) -> np.ndarray:

@@ -14,10 +14,10 @@ once. Distortion acts on normalised coordinates, so undistorting the resized ima
 resized K is the same mapping as undistorting the input with its K and then resizing (the
 undistorted image keeps the input's K); doing it after the shrink is cheaper and antialiased.
 
-:meth:`Preprocessor.to_input_resolution` inverts the chain for maps (masks, probabilities)
-at the working resolution or an integer fraction of it (the tracker's 1/8 maps), giving
-maps aligned with the original input frames (re-distorted when there is distortion; the
-parts of the input outside the crop take the value of the nearest map pixel).
+:meth:`Preprocessor.to_input_resolution` inverts the chain for maps (masks, probabilities,
+depth) that cover the working image at any resolution (the tracker's 1/8 maps, the depth
+stage's), giving maps aligned with the original input frames (re-distorted when there is
+distortion; the parts of the input outside the crop take the value of the nearest map pixel).
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ class Preprocessor:
             self._undistort_maps = cv2.initUndistortRectifyMap(
                 resized_K, self.calib.distortion, None, Calibration(self.intrinsics).K,
                 (w, h), cv2.CV_32FC1)
-        self._inverse_maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._inverse_maps: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         """Working image [h, w, 3] uint8 from an input image [H, W, 3] uint8."""
@@ -131,20 +131,20 @@ class Preprocessor:
         return self._to_working(depth.astype(np.float32, copy=False), cv2.INTER_NEAREST)
 
     def to_input_resolution(self, array: np.ndarray) -> np.ndarray:
-        """A map at the working resolution or 1/f of it ([h/f, w/f], integer f, e.g. the
-        tracker's 1/8 maps) brought to the input image [H, W], aligned with the input frames.
+        """A map ``[h', w']`` covering the working image at any resolution (the working one,
+        the tracker's 1/8, the depth stage's; pixel-centre convention, as
+        ``resize_intrinsics``) brought to the input image [H, W], aligned with the input frames.
 
         bool maps are interpolated bilinearly and thresholded at 0.5 (bool out); floating maps
         bilinearly (float32 out); integer maps are labels and take the nearest value (same
         dtype out). Input pixels outside the working crop take the nearest map value.
         """
         array = np.asarray(array)
-        h, w = self.working_size
-        hm, wm = array.shape[:2]
-        if array.ndim != 2 or hm == 0 or h % hm or w % wm or h // hm != w // wm:
-            raise InputError(f"expected a map [h/f, w/f] for the working size {h}x{w} and an "
-                             f"integer factor f, got {list(array.shape)}")
-        map_u, map_v = self._inverse_map(h // hm)
+        if array.ndim != 2 or 0 in array.shape:
+            raise InputError(f"expected a 2-D map covering the working image "
+                             f"{self.working_size[0]}x{self.working_size[1]}, got {list(array.shape)}")
+        hm, wm = array.shape
+        map_u, map_v = self._inverse_map(hm, wm)
         kind = array.dtype.kind
         src = array.astype(np.float32) if kind in "bf" else array
         if kind in "ui" and src.dtype not in (np.uint8, np.uint16, np.int16, np.int32):
@@ -174,9 +174,9 @@ class Preprocessor:
         h, w = self.working_size
         return np.ascontiguousarray(image[top:top + h, left:left + w])
 
-    def _inverse_map(self, factor: int) -> tuple[np.ndarray, np.ndarray]:
-        # Per input pixel, its position in a map at 1/factor of the working resolution.
-        if factor not in self._inverse_maps:
+    def _inverse_map(self, hm: int, wm: int) -> tuple[np.ndarray, np.ndarray]:
+        # Per input pixel, its position in a map of hm x wm covering the working image.
+        if (hm, wm) not in self._inverse_maps:
             H, W = self.input_size
             v, u = np.mgrid[0:H, 0:W].astype(np.float64)
             if self.calib.distortion is not None:
@@ -187,7 +187,8 @@ class Preprocessor:
                 u, v = pts[..., 0], pts[..., 1]
             sy, sx = self.scale
             top, left = self.crop
-            map_u = ((u + 0.5) * sx - left) / factor - 0.5
-            map_v = ((v + 0.5) * sy - top) / factor - 0.5
-            self._inverse_maps[factor] = (map_u.astype(np.float32), map_v.astype(np.float32))
-        return self._inverse_maps[factor]
+            h, w = self.working_size
+            map_u = ((u + 0.5) * sx - left) * (wm / w) - 0.5
+            map_v = ((v + 0.5) * sy - top) * (hm / h) - 0.5
+            self._inverse_maps[(hm, wm)] = (map_u.astype(np.float32), map_v.astype(np.float32))
+        return self._inverse_maps[(hm, wm)]
