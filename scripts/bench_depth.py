@@ -13,20 +13,26 @@ Initialisation (``"init"`` in the JSON), chosen by ``--init``:
   noise, 10 % per-frame scale error; see ``videodepth.metrics.simulate_ba_init``); the static
   probability is the ground-truth motion mask at 1/8 for generator scenes, all-static for
   hololens.
-- ``wp-pose``: the real pose stage on the same frames gives the poses, the BA disparity
-  (propagated to every frame, as ``wp-depth`` does) and the static probability; the ground
-  truth is scaled into the reconstruction by the Sim(3) trajectory alignment. With
+- ``wp-pose``: the user's path, ``run_pose`` then ``run_depth`` (what ``wp-depth`` runs):
+  the pose stage on the same frames gives the poses, the BA disparity (propagated to every
+  frame) and the static probability; depth and its starting point are read back from
+  ``depth.npz`` and mapped onto the input pixels through the pose stage's working crop; the
+  ground truth is scaled into the reconstruction by the Sim(3) trajectory alignment. With
   ``--track-all-frames`` the pose stage tracks all 373 hololens frames and the depth stage
-  gets every 10th (what ``wp-depth --depth-every 10`` does): the same 38 frames for depth,
-  with poses from small baselines. The generator sequences are tracked whole either way.
-  ``--inputs-cache DIR`` stores these inputs as ``DIR/<sequence>-<frames>f.npz`` (``-38of373f`` when all are tracked) and reuses them on
-  later runs, so that experiments on the depth stage skip the pose stage (minutes); a
-  cached file is the output of the pose stage *at the time it was written*, so delete it
-  after changing the pose stage. Reported numbers come from runs without the cache.
+  gets every 10th (``wp-depth --depth-every 10``): the same 38 frames for depth, with poses
+  from small baselines. The generator sequences are tracked whole either way. With
+  ``--prior simulated`` both stages also get a depth prior (``--depth-prior``): a mono-depth
+  network's output, simulated from the ground truth (:func:`write_simulated_prior`), so the
+  optimiser starts from the prior as MegaSaM's does. ``--inputs-cache DIR`` keeps the pose
+  folders (and prior maps) in DIR and reuses them, so that experiments on the depth stage
+  skip the pose stage (minutes); a kept folder is the output of the pose stage *at the time
+  it was written*, so delete it after changing the pose stage. Reported numbers come from
+  runs without the cache.
 
 Metrics: Abs.Rel, delta < 1.25, log-RMSE against ground truth with one median-based
 scale-and-shift per sequence (eval.metrics, MegaSaM protocol), at the ground truth's
-resolution (predictions upsampled bilinearly); temporal consistency with the poses the
+resolution (predictions upsampled bilinearly), of the optimised depth (``_cvd``) and of the
+optimiser's starting depth (``_init``: the initialisation as resampled onto its grid); temporal consistency with the poses the
 optimiser used (ground truth, or wp-pose's with ``--init wp-pose``) on static ground-truth
 pixels; mesh Chamfer distance (cm) between the TSDF mesh of the
 optimised depth and the TSDF mesh of ground-truth depth, both with the same poses and masks.
@@ -38,7 +44,7 @@ import argparse
 import json
 import resource
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -50,10 +56,12 @@ sys.path.insert(0, str(ROOT))
 
 from eval.datasets import load  # noqa: E402
 from eval.metrics import DepthEvalConfig, depth_metrics  # noqa: E402
-from videodepth.cvd import CVDConfig, optimize_depth  # noqa: E402
+from videodepth.cvd import CVDConfig, optimize_depth, scale_intrinsics  # noqa: E402
 from videodepth.fusion import chamfer_distance, sample_mesh, tsdf_mesh  # noqa: E402
 from videodepth.metrics import simulate_ba_init, temporal_consistency  # noqa: E402
 
+PRIOR = ("GT depth at 1/2 res, 15% smooth log-depth warp (correlated over 1/10 of the width), "
+         "10% per-frame scale error")
 INIT = ("GT poses; simulated BA disparity (GT depth at 1/8 res, 15% smooth log noise, "
         "10% per-frame scale error); static prob = GT motion mask at 1/8 (generator) / 1 (hololens)")
 
@@ -67,110 +75,137 @@ def _down_mask(mask: np.ndarray, factor: int) -> np.ndarray:
     return np.stack([cv2.resize(m.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) for m in mask])
 
 
-def make_inputs(name: str, args) -> dict:
-    """Frames, poses, intrinsics, initial disparity, static probability and ground truth."""
-    tracked = None  # frames the pose stage tracks, when more than those given depth
+def load_sequence(name: str, args) -> dict:
+    """Frames given depth (``rgb``), their ground truth (``gt``, ``dynamic``, ``c2w``), the
+    intrinsics ``K``, and what the pose stage tracks: ``tracked`` () -> all its frames,
+    ``tracked_depth`` () -> their ground-truth depth (for a simulated prior), and
+    ``positions`` of the depth frames among them."""
     if name == "hololens-000":
         full = load("deepvideomvs", args.data, "hololens-000")
         sel = np.arange(0, len(full), 10)
         seq = full.subset(sel)
-        rgb = np.stack(list(seq.frames()))
         gt = np.stack([seq.depth(i) for i in range(len(seq))])
-        dynamic = np.zeros(gt.shape, bool)
-        c2w, K = seq.gt_c2w, seq.intrinsics
+        out = {"rgb": np.stack(list(seq.frames())), "gt": gt, "dynamic": np.zeros(gt.shape, bool),
+               "c2w": seq.gt_c2w, "K": seq.intrinsics}
         if args.track_all_frames:
-            tracked = (lambda: np.stack(list(full.frames())), sel, len(full))
+            return {**out, "tracked": lambda: np.stack(list(full.frames())), "positions": sel,
+                    "tracked_depth": lambda: np.stack([full.depth(i) for i in range(len(full))])}
     else:
         from wildpose.synth import SceneConfig, generate
 
         seed = int(name.split("-")[-1])
         seq = generate(SceneConfig(height=240, width=320, frames=args.synth_frames, seed=seed,
                                    dynamic=2))
-        rgb, gt, dynamic, c2w, K = seq.rgb, seq.depth, seq.dynamic_mask, seq.c2w, seq.intrinsics
-    K = np.asarray(K, np.float64)
-    if args.init == "wp-pose":
-        if tracked is None:
-            return _cached(args.inputs_cache, f"{name}-{len(rgb)}f",
-                           lambda: _wp_pose_inputs(rgb, np.arange(len(rgb)), gt, dynamic, c2w, K))
-        frames, positions, n_tracked = tracked
-        return _cached(args.inputs_cache, f"{name}-{len(rgb)}of{n_tracked}f",
-                       lambda: _wp_pose_inputs(frames(), positions, gt, dynamic, c2w, K))
-    init = simulate_ba_init(gt, factor=8, noise=0.15, scale_jitter=0.1, seed=args.seed)
-    return {"rgb": rgb, "gt": gt, "dynamic": dynamic, "c2w": c2w, "K": K,
-            "init": init, "static_prob": 1.0 - _down_mask(dynamic, 8)}
+        out = {"rgb": seq.rgb, "gt": seq.depth, "dynamic": seq.dynamic_mask, "c2w": seq.c2w,
+               "K": seq.intrinsics}
+    n = len(out["rgb"])
+    return {**out, "tracked": lambda: out["rgb"], "positions": np.arange(n),
+            "tracked_depth": lambda: out["gt"]}
 
 
-def _cached(folder: str | None, name: str, compute) -> dict:
-    """``compute()``'s dict of arrays, read from / written to ``folder/name.npz`` when a
-    folder is given."""
-    if folder is None:
-        return compute()
-    path = Path(folder, f"{name}.npz")
-    if path.is_file():
-        with np.load(path) as f:
-            return {k: f[k] for k in f.files}
-    inputs = compute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, **inputs)
-    return inputs
+def run_simulated(seq: dict, args, cfg: CVDConfig) -> dict:
+    """The optimiser alone, on ground-truth poses and a simulated BA disparity."""
+    init = simulate_ba_init(seq["gt"], factor=8, noise=0.15, scale_jitter=0.1, seed=args.seed)
+    static_prob = 1.0 - _down_mask(seq["dynamic"], 8)
+    res = optimize_depth(seq["rgb"], seq["c2w"], seq["K"], init, static_prob, cfg)
+    size = seq["gt"].shape[1:]
+    return {"pred": _up(res.depth, size), "init": _up(res.init_depth, size), "c2w": seq["c2w"],
+            "gt": seq["gt"], "metres_per_unit": 1.0, "half": res.depth,
+            "cvd_s": res.stats["total_s"], "flow_s": res.stats["flow_s"],
+            "pair_elements": res.stats.get("stage2_elements")}
 
 
-def _wp_pose_inputs(tracked_rgb, positions, gt, dynamic, gt_c2w, K) -> dict:
-    """The real pipeline's inputs: poses, BA disparity (propagated to every frame) and
-    static probability from the pose stage, which tracks ``tracked_rgb``; the depth stage
-    gets its frames at ``positions`` (as ``wp-depth --depth-every`` does), whose ground
-    truth ``gt`` / ``gt_c2w`` is. The reconstruction has its own scale, so the ground
-    truth is brought into it by the Sim(3) that aligns the trajectories at ``positions``,
-    which keeps the depth metrics (median scale and shift) and the temporal check
-    meaningful."""
+def write_simulated_prior(depth: np.ndarray, folder: Path, seed: int) -> None:
+    """A mono-depth network's output, simulated: ground-truth depth at 1/2 resolution with
+    a smooth log-depth warp of std 15 % (Gaussian-correlated over a tenth of the image
+    width: networks err in the layout, not in the local relief), a per-frame scale error
+    of std 10 %, holes filled; written as ``{frame:06d}.npy`` (metres) for ``--depth-prior``."""
+    n, H, W = depth.shape
+    disp = simulate_ba_init(depth, factor=2, noise=0.15, smooth=W / 20, scale_jitter=0.1,
+                            seed=seed)
+    folder.mkdir(parents=True)
+    for i, d in enumerate(disp):
+        np.save(folder / f"{i:06d}.npy", cv2.resize(1.0 / d, (W, H), interpolation=cv2.INTER_LINEAR))
+
+
+def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict:
+    """The user's path: ``run_pose`` then ``run_depth`` (what ``wp-depth`` runs, with
+    ``--depth-every`` when the depth frames are a subset, and ``--depth-prior`` with
+    ``--prior simulated``); depth and its initialisation read back from ``depth.npz`` and
+    mapped onto the input pixels; the ground truth scaled into the reconstruction by the
+    Sim(3) that aligns the trajectories at the depth frames."""
     from eval.metrics.trajectory import align_trajectory
-    from videodepth.pipeline import propagate_keyframe_disparity
-    from wildpose.io import Calibration, frames_from_arrays
-    from wildpose.pipeline import estimate_poses
-    from wildpose.tracker.tracker import intrinsics_eighth
+    from videodepth.pipeline import DepthStageConfig, run_depth
+    from wildpose.io.outputs import pose_preprocessor, read_pose_outputs
+    from wildpose.pipeline import run_pose
 
-    res, pre = estimate_poses(frames_from_arrays(tracked_rgb), Calibration(K), progress=False)
-    # The BA maps cover the working crop (a few pixels smaller than the input at most);
-    # the optimiser resamples them onto the input frames' grid.
-    K8 = intrinsics_eighth(torch.as_tensor(pre.intrinsics)).numpy()
-    init = propagate_keyframe_disparity(res.keyframe_disps, res.keyframe_positions, res.c2w, K8,
-                                        positions=positions)
-    c2w = res.c2w[positions].copy()
-    # Express the ground truth in the reconstruction's frame and scale.
-    _, _, _, s = align_trajectory(c2w, gt_c2w)
-    return {"rgb": tracked_rgb[positions], "gt": gt / s, "dynamic": dynamic, "c2w": c2w, "K": K,
-            "init": init, "static_prob": res.static_prob[positions]}
+    positions = seq["positions"]
+    tracked = seq["tracked"]()
+    every = int(positions[1] - positions[0])
+    if not np.array_equal(positions, np.arange(0, len(tracked), every)):
+        raise ValueError("the depth frames must be every k-th tracked frame")
+    tag = f"{name}-{len(positions)}f" if len(positions) == len(tracked) else \
+        f"{name}-{len(positions)}of{len(tracked)}f"
+    folder = work / (tag + ("-prior" if args.prior == "simulated" else ""))
+    prior = None
+    if args.prior == "simulated":
+        prior = folder.with_name(folder.name + "-maps")
+        if not prior.is_dir():
+            write_simulated_prior(seq["tracked_depth"](), prior, args.seed)
+    if not (folder / "poses.npz").is_file():
+        run_pose(tracked, seq["K"], folder, depth_prior=prior, overwrite=True, progress=False)
+    depth_cfg = DepthStageConfig(cvd=cfg, every=every, save_init=True, mesh=False, exports=(),
+                                 preview=False)
+    summary = run_depth(folder, tracked, depth_prior=prior, config=depth_cfg, overwrite=True,
+                        progress=False)
+    pose = read_pose_outputs(folder)
+    pre = pose_preprocessor(pose)
+    with np.load(folder / "depth.npz") as f:
+        depth, init = f["depth"], f["init_depth"]
+    c2w = pose.c2w[positions]
+    _, _, _, s = align_trajectory(c2w, seq["c2w"])
+    size = seq["gt"].shape[1:]
+    pred = np.stack([pre.to_input_resolution(d) for d in depth])
+    half = np.stack([cv2.resize(d, (size[1] // 2, size[0] // 2), interpolation=cv2.INTER_AREA)
+                     for d in pred])
+    return {"pred": pred, "init": np.stack([pre.to_input_resolution(d) for d in init]),
+            "c2w": c2w, "gt": seq["gt"] / s, "metres_per_unit": s, "half": half,
+            "cvd_s": summary["timings_s"]["cvd"], "flow_s": summary["cvd"]["flow_s"],
+            "pair_elements": summary["cvd"].get("stage2_elements"),
+            "prior_scale_to_poses": summary["prior_scale_to_poses"]}
 
 
-def evaluate(name: str, args, cfg: CVDConfig, mesh: bool) -> dict:
-    d = make_inputs(name, args)
-    gt, size = d["gt"], d["gt"].shape[1:]
-    t = time.perf_counter()
-    res = optimize_depth(d["rgb"], d["c2w"], d["K"], d["init"], d["static_prob"], cfg)
-    elapsed = time.perf_counter() - t
-    pred, base = _up(res.depth, size), _up(1.0 / d["init"], size)
+def evaluate(name: str, args, cfg: CVDConfig, mesh: bool, work: Path) -> dict:
+    seq = load_sequence(name, args)
+    r = run_simulated(seq, args, cfg) if args.init == "simulated" else \
+        run_pipeline(name, seq, args, cfg, work)
+    gt, K = r["gt"], np.asarray(seq["K"], np.float64)
     proto = DepthEvalConfig(alignment="median_scale_shift")
-    m_cvd, m_init = depth_metrics(pred, gt, proto), depth_metrics(base, gt, proto)
-    static_gt = (gt > 0) & ~d["dynamic"]
+    m_cvd, m_init = depth_metrics(r["pred"], gt, proto), depth_metrics(r["init"], gt, proto)
+    static_gt = (gt > 0) & ~seq["dynamic"]
     out = {
-        "frames": int(len(gt)), "cvd_size": list(res.depth.shape[1:]),
+        "frames": int(len(gt)), "cvd_size": list(r["half"].shape[1:]),
         "absrel_init": m_init.abs_rel, "absrel_cvd": m_cvd.abs_rel,
         "delta125_init": m_init.delta1, "delta125_cvd": m_cvd.delta1,
         "logrmse_init": m_init.log_rmse, "logrmse_cvd": m_cvd.log_rmse,
-        "temporal_consistency_init": temporal_consistency(base, d["c2w"], d["K"], static_gt),
-        "temporal_consistency_cvd": temporal_consistency(pred, d["c2w"], d["K"], static_gt),
-        "cvd_s": elapsed, "cvd_s_per_frame": elapsed / len(gt),
-        "flow_s": res.stats["flow_s"], "pair_elements": res.stats.get("stage2_elements"),
+        "temporal_consistency_init": temporal_consistency(r["init"], r["c2w"], K, static_gt),
+        "temporal_consistency_cvd": temporal_consistency(r["pred"], r["c2w"], K, static_gt),
+        "cvd_s": r["cvd_s"], "cvd_s_per_frame": r["cvd_s"] / len(gt),
+        "flow_s": r["flow_s"], "pair_elements": r["pair_elements"],
     }
-    if mesh:
-        hd, wd = res.depth.shape[1:]
-        small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in d["rgb"]])
+    if "prior_scale_to_poses" in r:
+        out["prior_scale_to_poses"] = r["prior_scale_to_poses"]
+    if mesh:  # on the (H // 2, W // 2) grid of the input frames; in ground-truth centimetres
+        depth = r["half"]
+        hd, wd = depth.shape[1:]
+        small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in seq["rgb"]])
         gt_small = np.stack([cv2.resize(g, (wd, hd), interpolation=cv2.INTER_NEAREST) for g in gt])
-        static = _down_mask(d["dynamic"], 2)[:, :hd, :wd] < 0.5
-        mesh_cvd = tsdf_mesh(res.depth, small, d["c2w"], res.intrinsics, static)
-        mesh_gt = tsdf_mesh(gt_small, small, d["c2w"], res.intrinsics, static)
-        out["mesh_chamfer_cm"] = 100 * chamfer_distance(sample_mesh(mesh_cvd, 30000),
-                                                        sample_mesh(mesh_gt, 30000))
+        static = _down_mask(seq["dynamic"], 2)[:, :hd, :wd] < 0.5
+        K_half = scale_intrinsics(K, gt.shape[1:], (hd, wd))
+        mesh_cvd = tsdf_mesh(depth, small, r["c2w"], K_half, static)
+        mesh_gt = tsdf_mesh(gt_small, small, r["c2w"], K_half, static)
+        out["mesh_chamfer_cm"] = 100 * r["metres_per_unit"] * chamfer_distance(
+            sample_mesh(mesh_cvd, 30000), sample_mesh(mesh_gt, 30000))
     return out
 
 
@@ -187,7 +222,7 @@ def main() -> None:
     ap.add_argument("--grad-beta", type=float, default=CVDConfig.grad_beta,
                     help="sharpness of the gradient-matching weight (large = unweighted L1)")
     ap.add_argument("--w-normal", type=float, default=CVDConfig.w_normal,
-                    help="weight of the normal term (MegaSaM: 5, for mono-depth initialisations)")
+                    help="weight of the normal term (MegaSaM: 5)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init", choices=["simulated", "wp-pose"], default="simulated",
@@ -195,28 +230,37 @@ def main() -> None:
     ap.add_argument("--track-all-frames", action="store_true",
                     help="with --init wp-pose: the pose stage tracks all 373 hololens frames and "
                          "the depth stage takes every 10th (wp-depth --depth-every 10)")
+    ap.add_argument("--prior", choices=["none", "simulated"], default="none",
+                    help="with --init wp-pose: a simulated mono-depth prior for both stages "
+                         "(wp-depth --depth-prior)")
     ap.add_argument("--inputs-cache", metavar="DIR",
-                    help="with --init wp-pose: reuse / store the pose stage's output as DIR/<sequence>-<frames>f.npz")
+                    help="with --init wp-pose: keep the pose-stage folders (and prior maps) in "
+                         "DIR and reuse them on later runs")
     args = ap.parse_args()
+    if args.init != "wp-pose" and (args.prior != "none" or args.track_all_frames or args.inputs_cache):
+        ap.error("--prior, --track-all-frames and --inputs-cache need --init wp-pose")
     torch.set_num_threads(args.threads)
     cfg = CVDConfig(stage1_iters=args.stage1_iters, stage2_iters=args.stage2_iters,
                     si_scale=args.si_scale, grad_beta=args.grad_beta, w_normal=args.w_normal)
-    result = {"init": INIT if args.init == "simulated" else "wp-pose (weight-free frontend)" + (
-                  ", hololens: all frames tracked, depth on every 10th" if args.track_all_frames
-                  else ""),
-              "threads": args.threads,
+    init = INIT if args.init == "simulated" else "wp-pose (weight-free frontend)" + (
+        ", hololens: all frames tracked, depth on every 10th" if args.track_all_frames else "") + (
+        f", depth prior: {PRIOR}" if args.prior == "simulated" else "")
+    result = {"init": init, "threads": args.threads,
               "config": {"stage1_iters": cfg.stage1_iters, "stage2_iters": cfg.stage2_iters,
-                         "si_scale": cfg.si_scale, "grad_beta": cfg.grad_beta, "w_normal": cfg.w_normal,
+                         "si_scale": cfg.si_scale, "grad_beta": cfg.grad_beta,
+                         "w_normal": cfg.w_normal,
                          "steps": list(cfg.flow.steps)},
               "sequences": {}}
     names = (["hololens-000"] if Path(args.data, "hololens-000").is_dir() else []) + \
         [f"synth-{s}" for s in args.synth]
-    for k, name in enumerate(names):
-        result["sequences"][name] = evaluate(name, args, cfg, mesh=name.startswith("synth") and
-                                             name == f"synth-{args.synth[0]}")
-        if name == "hololens-000":
-            result["cvd_s_per_frame"] = result["sequences"][name]["cvd_s_per_frame"]
-            result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    with tempfile.TemporaryDirectory(prefix="bench-depth-") as tmp:
+        work = Path(args.inputs_cache or tmp)
+        for name in names:
+            first_synth = name == f"synth-{args.synth[0]}" if args.synth else False
+            result["sequences"][name] = evaluate(name, args, cfg, first_synth, work)
+            if name == "hololens-000":
+                result["cvd_s_per_frame"] = result["sequences"][name]["cvd_s_per_frame"]
+                result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     seqs = result["sequences"].values()
     for key in ("absrel", "delta125", "temporal_consistency"):
         for kind in ("init", "cvd"):

@@ -67,6 +67,7 @@ def test_run_depth_writes_every_output(done):
         assert d["intrinsics"][0] == pytest.approx(summary["intrinsics_depth"][0])
         assert list(d["frame_indices"]) == list(range(0, STRIDE * N, STRIDE))
         assert d["uncertainty"].shape == depth.shape
+        assert "init_depth" not in d.files  # only with save_init
     assert depth.shape[1:] == (gt.shape[1] // 2, gt.shape[2] // 2)
     for name in ("points.ply", "mesh.ply", "mesh.glb", "transforms.json", "preview.mp4",
                  "sparse/0/images.txt", "images/000000.jpg", "depth/000004.png", "depth_run.json"):
@@ -126,8 +127,16 @@ def test_metric_prior_is_aligned_to_the_pose_scale(shared_data, tmp_path):
         np.save(prior / f"{int(i):06d}.npy", 2.0 * seq.depth(int(i)))
     cfg = DepthStageConfig(cvd=CVDConfig(stage1_iters=20, stage2_iters=10), mesh=False,
                            exports=(), preview=False)
-    summary = run_depth(folder, depth_prior=prior, config=cfg, progress=False)
+    summary = run_depth(folder, depth_prior=prior, config=replace(cfg, save_init=True),
+                        progress=False)
     assert summary["prior_scale_to_poses"] == pytest.approx(2.0, rel=0.1)
+    # The optimiser started from the prior in the poses' scale (the true depth, here).
+    with np.load(folder / "depth.npz") as d:
+        init, depth = d["init_depth"], d["depth"]
+    assert init.shape == depth.shape
+    half = np.stack([cv2.resize(g, init.shape[:0:-1], interpolation=cv2.INTER_NEAREST) for g in gt])
+    ok = (half > 0) & (init > 0)
+    assert np.median(init[ok] / half[ok]) == pytest.approx(1.0, abs=0.05)
     # Depth for a subset: the scale still comes from all keyframes (2, 4, 8 are not in it).
     summary = run_depth(folder, depth_prior=prior, config=replace(cfg, every=3), overwrite=True,
                         progress=False)

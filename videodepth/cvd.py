@@ -71,12 +71,13 @@ class CVDConfig:
             gradient-matching weights are re-computed every this many iterations.
         w_ratio, w_flow, w_si, w_grad, w_normal: loss weights (MegaSaM: 1, 0.2, 1, 2, 5).
             w_normal is 0 here by default: the normal term holds the initialisation's
-            surface orientation, right for a mono-depth network's sharp maps (MegaSaM) but
-            not for BA disparity upsampled from 1/8 resolution, whose relief at this scale
-            is interpolation and noise (at fx = 250 px a log-depth slope of 2 % per pixel
-            is a tilt of about 80 degrees); with it at 5 the BA-initialised benchmarks lose
-            most of their gain (BENCHMARKS.md). :mod:`videodepth.pipeline` sets 5 when the
-            initialisation is a depth prior.
+            surface orientation, and at the optimisation's resolution orientation is very
+            sensitive to relief (at fx = 250 px a log-depth slope of 2 % per pixel is a
+            tilt of about 80 degrees), so it pins whatever shape error the start has: the
+            interpolation and noise of BA disparity upsampled from 1/8 resolution, and a
+            depth prior's smooth warps (with a simulated mono-depth prior, delta1.25 0.97 /
+            0.99 at 0 against 0.88 / 0.90 at 5 and 0.91 / 0.92 at 1; with the BA start
+            the benchmarks lose most of their gain at 5; BENCHMARKS.md).
         si_scale: kappa of the scale-invariant prior ``var(g) + kappa * mean(g)^2`` per frame
             (``g`` = log disparity minus its reference). MegaSaM's kappa = 0 leaves a frame's
             scale free, so a frame that no flow constrains drifts at Adam's step size on
@@ -152,12 +153,15 @@ class CVDResult:
             = inconsistent across views or moving.
         intrinsics: ``[4]`` (fx, fy, cx, cy) of the h x w maps.
         stats: timings (s), iteration counts, final loss values.
+        init_depth: ``[N, h, w]`` float32, the initial disparity as the optimiser took it
+            (resampled to h x w, unknown values filled), as depth.
     """
 
     depth: np.ndarray
     uncertainty: np.ndarray
     intrinsics: np.ndarray
     stats: dict
+    init_depth: np.ndarray
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -653,4 +657,5 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
     stats.update({"flow_s": t_flow, "total_s": time.perf_counter() - t_start,
                   "stage1_iters": cfg.stage1_iters, "stage2_iters": cfg.stage2_iters})
     return CVDResult(depth=depth.float().cpu().numpy(), uncertainty=(1 - u_out).float().cpu().numpy(),
-                     intrinsics=K_half, stats=stats)
+                     intrinsics=K_half, stats=stats,
+                     init_depth=torch.exp(-y0_all).float().cpu().numpy())

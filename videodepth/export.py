@@ -100,13 +100,18 @@ def read_depth_exr(path: str | Path) -> np.ndarray:
 
 
 def write_depth_npz(path: str | Path, depth: np.ndarray, uncertainty: np.ndarray,
-                    frame_indices: np.ndarray, intrinsics: np.ndarray) -> None:
-    """``depth.npz``: ``depth [N,H,W]`` float32, ``uncertainty``, ``frame_indices``, ``intrinsics``."""
+                    frame_indices: np.ndarray, intrinsics: np.ndarray,
+                    init_depth: np.ndarray | None = None) -> None:
+    """``depth.npz``: ``depth [N,H,W]`` float32, ``uncertainty``, ``frame_indices``,
+    ``intrinsics``, and ``init_depth`` (the optimiser's start, same shape) when given."""
+    arrays = dict(depth=np.asarray(depth, np.float32), uncertainty=np.asarray(uncertainty, np.float32),
+                  frame_indices=np.asarray(frame_indices, np.int64),
+                  intrinsics=np.asarray(intrinsics, np.float64))
+    if init_depth is not None:
+        arrays["init_depth"] = np.asarray(init_depth, np.float32)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
-            np.savez(f, depth=np.asarray(depth, np.float32), uncertainty=np.asarray(uncertainty, np.float32),
-                     frame_indices=np.asarray(frame_indices, np.int64),
-                     intrinsics=np.asarray(intrinsics, np.float64))
+            np.savez(f, **arrays)
 
 
 def write_mask_png(path: str | Path, dynamic: np.ndarray) -> None:

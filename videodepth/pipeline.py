@@ -28,7 +28,7 @@ import sys
 import tempfile
 import time
 import uuid
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -72,15 +72,15 @@ class DepthStageConfig:
         preview: write ``preview.mp4``.
         static_threshold: a pixel is static where the pose stage's static probability
             (upsampled) exceeds this.
-        prior_w_normal: the optimiser's normal weight when the initialisation is a depth
-            prior (MegaSaM's 5 for mono-depth maps); the BA initialisation uses
-            ``cvd.w_normal`` (see :class:`~videodepth.cvd.CVDConfig`).
         every: depth for every ``every``-th frame of the pose folder only (positions 0,
             every, 2 every, ...). Tracking all frames and computing depth for a subset
             gives the subset better poses than tracking the subset alone: small baselines
             are what the tracker needs (hololens-000, depth on every 10th frame: Abs.Rel
             0.58 -> 0.27 with all frames tracked, 0.66 -> 0.57 with only those 38 tracked;
             BENCHMARKS.md).
+        save_init: also store the optimiser's starting depth (``init_depth``) in
+            ``depth.npz``, to see what the consistency optimisation changed (the depth
+            benchmark scores both).
     """
 
     cvd: CVDConfig = field(default_factory=CVDConfig)
@@ -90,8 +90,8 @@ class DepthStageConfig:
     exports: tuple[str, ...] = ("colmap", "nerfstudio")
     preview: bool = True
     static_threshold: float = 0.5
-    prior_w_normal: float = 5.0
     every: int = 1
+    save_init: bool = False
 
     def __post_init__(self) -> None:
         if int(self.every) != self.every or self.every < 1:
@@ -156,41 +156,14 @@ def propagate_keyframe_disparity(disps: np.ndarray, keyframes: np.ndarray, c2w: 
     return out
 
 
-def _read_run_info(folder: Path) -> dict:
-    path = folder / "run.json"
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path} is not valid JSON: {e}") from e
-
-
-def _preprocessor(pose, run_info: dict):
-    """Rebuild the pose stage's Preprocessor and check that it reproduces its intrinsics."""
-    from wildpose.io.intrinsics import Calibration
-    from wildpose.io.preprocess import Preprocessor
-
-    prep = run_info.get("preprocessing", {})
-    dist = prep.get("distortion")
-    calib = Calibration(pose.intrinsics_input, None if dist is None else np.asarray(dist))
-    resized = prep.get("resized_size")
-    area = int(resized[0] * resized[1]) if resized else int(np.prod(pose.image_size))
-    for multiple in (8, 16):
-        pre = Preprocessor(calib, pose.input_size, target_area=area, multiple=multiple)
-        if tuple(pre.working_size) == tuple(pose.image_size) and \
-                np.allclose(pre.intrinsics, pose.intrinsics, rtol=1e-6, atol=1e-6):
-            return pre
-    raise InputError(f"cannot reproduce the pose stage's preprocessing (working size "
-                     f"{pose.image_size}, intrinsics {pose.intrinsics.tolist()}) from run.json")
-
-
-def _read_frames(pose, run_info: dict, frames, pre, positions: np.ndarray) -> np.ndarray:
+def _read_frames(pose, frames, pre, positions: np.ndarray) -> np.ndarray:
     """Working-resolution frames ``[M, h, w, 3]`` of the pose folder's frames at
     ``positions``; ``frames``, when given, holds all N of the pose folder's frames."""
     n = len(pose.frame_indices)
     if frames is None:
         from wildpose.io.frames import open_source
 
-        spec = run_info.get("input", {})
+        spec = pose.run_info.get("input", {})
         path = spec.get("path")
         if not path:
             raise MissingInputError("run.json names no input path; pass the frames to run_depth")
@@ -318,7 +291,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
         OutputExistsError: depth outputs exist and ``overwrite`` is False.
         OSError: writing failed (e.g. disk full); nothing in the folder was changed.
     """
-    from wildpose.io.outputs import read_pose_outputs
+    from wildpose.io.outputs import pose_preprocessor, read_pose_outputs
 
     cfg = config or DepthStageConfig()
     folder = Path(pose_dir)
@@ -330,14 +303,13 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                                 "pass overwrite (--overwrite) to replace them")
     t0 = time.perf_counter()
     pose = read_pose_outputs(folder)
-    run_info = _read_run_info(folder)
-    pre = _preprocessor(pose, run_info)
+    pre = pose_preprocessor(pose)
     sel = np.arange(0, len(pose.frame_indices), cfg.every)
     if len(sel) < 2:
         raise InputError(f"depth for 1 in {cfg.every} of the pose folder's "
                          f"{len(pose.frame_indices)} frames leaves {len(sel)}; the depth stage "
                          "needs at least 2 (lower --depth-every)")
-    rgb = _read_frames(pose, run_info, frames, pre, sel)
+    rgb = _read_frames(pose, frames, pre, sel)
     n = len(rgb)
     h8, w8 = pose.static_prob.shape[1:]
     K8 = scale_intrinsics(pose.intrinsics, pose.image_size, (h8, w8))
@@ -354,8 +326,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     with _bar(progress, total * len(_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
               "consistent depth") as bar:
         rgb_d, K_d = depth_stage_frames(rgb, pose.intrinsics, pre)
-        cvd_cfg = cfg.cvd if depth_prior is None else replace(cfg.cvd, w_normal=cfg.prior_w_normal)
-        res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cvd_cfg,
+        res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cfg.cvd,
                              progress=bar.update)
     depth, unc, Kd = res.depth, res.uncertainty, res.intrinsics
     hd, wd = depth.shape[1:]
@@ -369,7 +340,8 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     summary: dict = {}
     try:
         with _bar(progress, 4, "fusion and export") as bar:
-            write_depth_npz(tmp / "depth.npz", depth, unc, frame_indices, Kd)
+            write_depth_npz(tmp / "depth.npz", depth, unc, frame_indices, Kd,
+                            res.init_depth if cfg.save_init else None)
             over = sum(write_depth_png(tmp / "depth" / f"{nm}.png", d) for nm, d in zip(names, depth))
             cloud = fuse_points(depth, small, c2w, Kd, static, unc, cfg.fusion)
             write_ply_points(tmp / "points.ply", cloud)
