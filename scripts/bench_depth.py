@@ -134,7 +134,7 @@ def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict
     ``--prior simulated``); depth and its initialisation read back from ``depth.npz`` and
     mapped onto the input pixels; the ground truth scaled into the reconstruction by the
     Sim(3) that aligns the trajectories at the depth frames."""
-    from eval.metrics.trajectory import align_trajectory
+    from eval.metrics.trajectory import ate
     from videodepth.pipeline import DepthStageConfig, run_depth
     from wildpose.io.outputs import pose_preprocessor, read_pose_outputs
     from wildpose.pipeline import run_pose
@@ -163,7 +163,8 @@ def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict
     with np.load(folder / "depth.npz") as f:
         depth, init = f["depth"], f["init_depth"]
     c2w = pose.c2w[positions]
-    _, _, _, s = align_trajectory(c2w, seq["c2w"])
+    traj = ate(c2w, seq["c2w"])
+    s = traj.scale  # ground-truth metres per reconstruction unit (pred -> GT Sim(3))
     size = seq["gt"].shape[1:]
     pred = np.stack([pre.to_input_resolution(d) for d in depth])
     half = np.stack([cv2.resize(d, (size[1] // 2, size[0] // 2), interpolation=cv2.INTER_AREA)
@@ -172,7 +173,7 @@ def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict
             "c2w": c2w, "gt": seq["gt"] / s, "metres_per_unit": s, "half": half,
             "cvd_s": summary["timings_s"]["cvd"], "flow_s": summary["cvd"]["flow_s"],
             "pair_elements": summary["cvd"].get("stage2_elements"),
-            "prior_scale_to_poses": summary["prior_scale_to_poses"]}
+            "prior_scale_to_poses": summary["prior_scale_to_poses"], "pose_ate_m": traj.rmse}
 
 
 def evaluate(name: str, args, cfg: CVDConfig, mesh: bool, work: Path) -> dict:
@@ -193,8 +194,9 @@ def evaluate(name: str, args, cfg: CVDConfig, mesh: bool, work: Path) -> dict:
         "cvd_s": r["cvd_s"], "cvd_s_per_frame": r["cvd_s"] / len(gt),
         "flow_s": r["flow_s"], "pair_elements": r["pair_elements"],
     }
-    if "prior_scale_to_poses" in r:
-        out["prior_scale_to_poses"] = r["prior_scale_to_poses"]
+    for key in ("pose_ate_m", "prior_scale_to_poses"):  # wp-pose only
+        if key in r:
+            out[key] = r[key]
     if mesh:  # on the (H // 2, W // 2) grid of the input frames; in ground-truth centimetres
         depth = r["half"]
         hd, wd = depth.shape[1:]

@@ -20,7 +20,6 @@ from wildpose.nets.corr import (build_corr_pyramid, lookup_corr_features, lookup
 from wildpose.nets.mast3r import RoPE2D, SelfAttention, patch_positions
 from wildpose.nets.update import GraphAgg, UpdateConfig, UpdateModule
 
-torch.set_num_threads(1)
 
 
 # ----------------------------------------------------------------------------- RoPE

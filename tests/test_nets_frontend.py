@@ -19,7 +19,6 @@ from wildpose.geometry import projective_transform, se3_identity
 from wildpose.nets import (CheckpointMismatchError, MASt3RBackbone, MASt3RConfig, WildPoseConfig,
                            WildPoseNet, save_checkpoint)
 
-torch.set_num_threads(1)
 
 H, W = 64, 96
 FX = 80.0

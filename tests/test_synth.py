@@ -3,7 +3,6 @@
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from wildpose.errors import InputError
 from wildpose.synth import PhotometricConfig, SceneConfig, generate
@@ -11,14 +10,6 @@ from wildpose.synth.motion import CAMERA_MOTIONS
 
 H, W = 192, 256
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small images: one thread is as fast and does not fight the shared cores."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def _warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:

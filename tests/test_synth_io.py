@@ -5,20 +5,12 @@ import json
 import cv2
 import numpy as np
 import pytest
-import torch
 from scipy.spatial.transform import Rotation
 
 from wildpose.cli.synth import main as wp_synth
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
 from wildpose.synth import SceneConfig, composite, generate, load_posed_rgbd, write_tum
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def _read_list(path):

@@ -14,7 +14,6 @@ from videodepth.flow import (DISFlow, FlowConfig, StepFlows, compute_step_flows,
 from videodepth.metrics import simulate_ba_init, temporal_consistency
 from wildpose.errors import InputError
 
-torch.set_num_threads(1)  # the suite shares 2 cores; OpenMP spins badly when oversubscribed
 
 
 def _numeric_check(fn, x, analytic, picks, eps=1e-6):

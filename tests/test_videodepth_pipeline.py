@@ -8,7 +8,6 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
-import torch
 
 import videodepth.pipeline as vp
 from eval.datasets import load
@@ -22,7 +21,6 @@ from wildpose.io.intrinsics import Calibration
 from wildpose.io.outputs import OutputFolder, PoseResult, write_pose_outputs
 from wildpose.io.preprocess import Preprocessor
 
-torch.set_num_threads(1)  # the suite shares 2 cores; OpenMP spins badly when oversubscribed
 STRIDE, N = 4, 10
 FAST = DepthStageConfig(cvd=CVDConfig(stage1_iters=60, stage2_iters=40), mesh_formats=("ply", "glb"))
 
