@@ -22,8 +22,8 @@ Initialisation (``"init"`` in the JSON), chosen by ``--init``:
   gets every 10th (``wp-depth --depth-every 10``): the same 38 frames for depth, with poses
   from small baselines. The generator sequences are tracked whole either way. With
   ``--prior simulated`` both stages also get a depth prior (``--depth-prior``): a mono-depth
-  network's output, simulated from the ground truth (:func:`write_simulated_prior`), so the
-  optimiser starts from the prior as MegaSaM's does. ``--inputs-cache DIR`` keeps the pose
+  network's output, simulated from the ground truth (``videodepth.metrics.
+  simulate_mono_depth``), so the optimiser starts from the prior as MegaSaM's does. ``--inputs-cache DIR`` keeps the pose
   folders (and prior maps) in DIR and reuses them, so that experiments on the depth stage
   skip the pose stage (minutes); a kept folder is the output of the pose stage *at the time
   it was written*, so delete it after changing the pose stage. Reported numbers come from
@@ -58,7 +58,8 @@ from eval.datasets import load  # noqa: E402
 from eval.metrics import DepthEvalConfig, depth_metrics  # noqa: E402
 from videodepth.cvd import CVDConfig, optimize_depth, scale_intrinsics  # noqa: E402
 from videodepth.fusion import chamfer_distance, sample_mesh, tsdf_mesh  # noqa: E402
-from videodepth.metrics import simulate_ba_init, temporal_consistency  # noqa: E402
+from videodepth.metrics import (simulate_ba_init, simulate_mono_depth,  # noqa: E402
+                                temporal_consistency)
 
 PRIOR = ("GT depth at 1/2 res, 15% smooth log-depth warp (correlated over 1/10 of the width), "
          "10% per-frame scale error")
@@ -116,16 +117,11 @@ def run_simulated(seq: dict, args, cfg: CVDConfig) -> dict:
 
 
 def write_simulated_prior(depth: np.ndarray, folder: Path, seed: int) -> None:
-    """A mono-depth network's output, simulated: ground-truth depth at 1/2 resolution with
-    a smooth log-depth warp of std 15 % (Gaussian-correlated over a tenth of the image
-    width: networks err in the layout, not in the local relief), a per-frame scale error
-    of std 10 %, holes filled; written as ``{frame:06d}.npy`` (metres) for ``--depth-prior``."""
-    n, H, W = depth.shape
-    disp = simulate_ba_init(depth, factor=2, noise=0.15, smooth=W / 20, scale_jitter=0.1,
-                            seed=seed)
+    """``videodepth.metrics.simulate_mono_depth`` of ``depth`` as ``{frame:06d}.npy``
+    (metres) in ``folder``, for ``--depth-prior``."""
     folder.mkdir(parents=True)
-    for i, d in enumerate(disp):
-        np.save(folder / f"{i:06d}.npy", cv2.resize(1.0 / d, (W, H), interpolation=cv2.INTER_LINEAR))
+    for i, d in enumerate(simulate_mono_depth(depth, seed)):
+        np.save(folder / f"{i:06d}.npy", d)
 
 
 def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict:

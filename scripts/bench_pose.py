@@ -1,6 +1,6 @@
 """Pose-stage accuracy and speed through the wp-pose code path.
 
-    python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic] [--rgbd]
+    python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic] [--rgbd] [--simulated-prior]
 
 Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
 kitti-06-first51 (driving); generator sequences with exact ground truth for the dynamic
@@ -35,24 +35,37 @@ def run_cli(args: list[str]) -> float:
     return time.perf_counter() - t
 
 
-def hololens(tmp: Path, rgbd: bool) -> dict:
+def hololens(tmp: Path, priors: list[str]) -> dict:
+    """Monocular hololens, then once per depth prior in ``priors`` (not the monocular
+    target): ``sensor`` (RGB-D mode) and ``simulated`` (a mono-depth network's output,
+    ``videodepth.metrics.simulate_mono_depth`` of the sensor depth)."""
     root = SHARED / "hololens-000"
-    out = tmp / "hololens"
-    elapsed = run_cli([str(root / "rgb"), "--intrinsics", str(root / "K.txt"), "--out", str(out)])
-    _, est = read_tum(out / "trajectory.tum")
+    args = [str(root / "rgb"), "--intrinsics", str(root / "K.txt")]
     gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
+    out = tmp / "hololens"
+    elapsed = run_cli(args + ["--out", str(out)])
+    _, est = read_tum(out / "trajectory.tum")
     info = json.loads((out / "run.json").read_text())
     kf = np.load(out / "poses.npz")["keyframe_indices"]
     res = {"hololens_ate_m": ate(est, gt).rmse, "hololens_kf_ate_m": ate(est[kf], gt[kf]).rmse,
            "hololens_fps": len(gt) / elapsed, "hololens_s": elapsed,
            "hololens_keyframes": int(len(kf)), "hololens_loop_closures": info["counts"]["loop_closures"]}
-    if rgbd:
-        # RGB-D mode: the sensor depth as the depth prior (not the monocular target).
-        out = tmp / "hololens_rgbd"
-        run_cli([str(root / "rgb"), "--intrinsics", str(root / "K.txt"), "--out", str(out),
-                 "--depth-prior", str(root / "depth")])
+    for prior in priors:
+        folder = root / "depth"
+        if prior == "simulated":
+            from eval.datasets import load
+            from videodepth.metrics import simulate_mono_depth
+
+            seq = load("deepvideomvs", SHARED, "hololens-000")
+            depth = simulate_mono_depth(np.stack([seq.depth(i) for i in range(len(seq))]))
+            folder = tmp / "simulated_prior"
+            folder.mkdir()
+            for path, d in zip(seq.frame_paths, depth):
+                np.save(folder / f"{path.stem}.npy", d)
+        out = tmp / f"hololens_{prior}"
+        run_cli(args + ["--out", str(out), "--depth-prior", str(folder)])
         _, est = read_tum(out / "trajectory.tum")
-        res["hololens_rgbd_ate_m"] = ate(est, gt).rmse
+        res[f"hololens_{'rgbd' if prior == 'sensor' else 'simulated_prior'}_ate_m"] = ate(est, gt).rmse
     return res
 
 
@@ -97,13 +110,15 @@ def main() -> int:
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--rgbd", action="store_true",
                     help="also run hololens with its sensor depth as the depth prior")
+    ap.add_argument("--simulated-prior", action="store_true",
+                    help="also run hololens with a simulated mono-depth prior")
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 5])
     args = ap.parse_args()
     out: dict = {}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         if not args.skip_real and SHARED.is_dir():
-            out.update(hololens(tmp, args.rgbd))
+            out.update(hololens(tmp, ["sensor"] * args.rgbd + ["simulated"] * args.simulated_prior))
             out.update(kitti(tmp))
         if not args.skip_synthetic:
             ratios, ious, penalties = [], [], []

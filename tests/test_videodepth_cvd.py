@@ -11,7 +11,7 @@ from eval.metrics import depth_metrics
 from videodepth.cvd import CVDConfig, _PairTerms, _Priors, align_prior_scale, optimize_depth
 from videodepth.flow import (DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid,
                              geometric_flow, patch_zncc)
-from videodepth.metrics import simulate_ba_init, temporal_consistency
+from videodepth.metrics import simulate_ba_init, simulate_mono_depth, temporal_consistency
 from wildpose.errors import InputError
 
 
@@ -254,6 +254,24 @@ def test_frame_without_flow_evidence_keeps_its_scale(clip):
     drift = np.abs(np.median(np.log(res.depth / base), axis=(1, 2)))
     assert drift[5] < 0.01
     assert np.median(drift) > 0.02  # the constrained frames do change scale
+
+
+def test_simulated_mono_depth_has_the_stated_errors():
+    # 15 % smooth log-depth warp, 10 % per-frame scale error, holes filled.
+    n, H, W = 40, 60, 80
+    v, u = np.mgrid[0:H, 0:W]
+    gt = np.broadcast_to(1.0 + 0.02 * u + 0.03 * v, (n, H, W)).astype(np.float32).copy()
+    gt[:, :5, :5] = 0.0
+    sim = simulate_mono_depth(gt, seed=2)
+    assert sim.shape == gt.shape and sim.dtype == np.float32 and (sim > 0).all()
+    inner = (slice(None), slice(8, -8), slice(8, -8))
+    err = np.log(sim[inner] / gt[inner])
+    scale = np.median(err.reshape(n, -1), axis=1)
+    assert 0.06 < scale.std() < 0.15
+    warp = err - scale[:, None, None]
+    assert 0.08 < warp.std() < 0.2
+    # Smooth: neighbouring pixels share their error.
+    assert np.abs(np.diff(warp, axis=2)).mean() < 0.1 * warp.std()
 
 
 def test_align_prior_scale():

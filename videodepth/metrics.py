@@ -15,7 +15,7 @@ import numpy as np
 
 from wildpose.errors import InputError
 
-__all__ = ["temporal_consistency", "simulate_ba_init"]
+__all__ = ["temporal_consistency", "simulate_ba_init", "simulate_mono_depth"]
 
 
 def temporal_consistency(depth: np.ndarray, c2w: np.ndarray, intrinsics,
@@ -100,3 +100,23 @@ def simulate_ba_init(gt_depth: np.ndarray, factor: int = 8, noise: float = 0.15,
         low = low * np.exp(eps + rng.normal(0.0, scale_jitter))
         out[i] = 1.0 / low
     return out
+
+
+def simulate_mono_depth(gt_depth: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A mono-depth network's output, simulated from ground-truth depth, for benchmarks of
+    the depth-prior path (``--depth-prior``) where no network's weights are available.
+
+    The ground truth at 1/2 resolution with a smooth log-depth warp of std 15 % correlated
+    over a tenth of the image width (networks err in the layout more than in the local
+    relief), a per-frame scale error of std 10 %, holes filled from the nearest valid
+    value, brought back to full resolution (bilinear, which also softens the edges).
+
+    Args:
+        gt_depth: ``[N, H, W]`` metres, 0 = missing.
+    Returns:
+        ``[N, H, W]`` float32 depth (> 0), metres up to the per-frame scale error.
+    """
+    n, H, W = gt_depth.shape
+    disp = simulate_ba_init(gt_depth, factor=2, noise=0.15, smooth=W / 20, scale_jitter=0.1,
+                            seed=seed)
+    return np.stack([cv2.resize(1.0 / d, (W, H), interpolation=cv2.INTER_LINEAR) for d in disp])
