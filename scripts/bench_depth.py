@@ -222,6 +222,9 @@ def main() -> None:
     ap.add_argument("--w-normal", type=float, default=CVDConfig.w_normal,
                     help="weight of the normal term (MegaSaM: 5)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default=None, help="optimiser device, e.g. cuda (default: CPU)")
+    ap.add_argument("--no-mesh", action="store_true",
+                    help="skip the mesh Chamfer distance (it needs Open3D)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init", choices=["simulated", "wp-pose"], default="simulated",
                     help="initial poses/disparity: GT poses + degraded GT depth, or the real pose stage")
@@ -239,11 +242,12 @@ def main() -> None:
         ap.error("--prior, --track-all-frames and --inputs-cache need --init wp-pose")
     torch.set_num_threads(args.threads)
     cfg = CVDConfig(stage1_iters=args.stage1_iters, stage2_iters=args.stage2_iters,
-                    si_scale=args.si_scale, grad_beta=args.grad_beta, w_normal=args.w_normal)
+                    si_scale=args.si_scale, grad_beta=args.grad_beta, w_normal=args.w_normal,
+                    device=args.device)
     init = INIT if args.init == "simulated" else "wp-pose (weight-free frontend)" + (
         ", hololens: all frames tracked, depth on every 10th" if args.track_all_frames else "") + (
         f", depth prior: {PRIOR}" if args.prior == "simulated" else "")
-    result = {"init": init, "threads": args.threads,
+    result = {"init": init, "threads": args.threads, "device": args.device or "cpu",
               "config": {"stage1_iters": cfg.stage1_iters, "stage2_iters": cfg.stage2_iters,
                          "si_scale": cfg.si_scale, "grad_beta": cfg.grad_beta,
                          "w_normal": cfg.w_normal,
@@ -254,7 +258,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-depth-") as tmp:
         work = Path(args.inputs_cache or tmp)
         for name in names:
-            first_synth = name == f"synth-{args.synth[0]}" if args.synth else False
+            first_synth = bool(args.synth) and name == f"synth-{args.synth[0]}" and not args.no_mesh
             result["sequences"][name] = evaluate(name, args, cfg, first_synth, work)
             if name == "hololens-000":
                 result["cvd_s_per_frame"] = result["sequences"][name]["cvd_s_per_frame"]

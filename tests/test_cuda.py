@@ -1,0 +1,47 @@
+"""The same code on a GPU: dense BA and the consistent-depth optimiser give the CPU's answer
+on CUDA. Skipped without CUDA (CI has none); run by scripts/device_check.sh on a GPU."""
+
+import numpy as np
+import pytest
+import torch
+
+from videodepth.cvd import CVDConfig, optimize_depth
+from videodepth.metrics import simulate_ba_init
+from wildpose.ba import BAConfig, bundle_adjust
+from wildpose.ba.problems import make_problem, pose_errors
+from wildpose.synth import SceneConfig, generate
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+def test_bundle_adjust_on_cuda_matches_cpu():
+    pb = make_problem(9, 36, seed=1)
+    p0, d0 = pb.perturbed(seed=11)
+    cfg = BAConfig(iterations=1, lm=1e-8, ep=1e-8)
+    out = {}
+    for dev in ("cpu", "cuda"):
+        poses, disps = p0.to(dev), d0.to(dev)
+        args = [t.to(dev) for t in (pb.intrinsics, pb.targets, torch.ones_like(pb.targets))]
+        eta = torch.full_like(disps, 1e-8)
+        for _ in range(10):
+            poses, disps = bundle_adjust(poses, disps, args[0], args[1], args[2], eta,
+                                         pb.ii.to(dev), pb.jj.to(dev), t0=2, config=cfg)
+        assert poses.device.type == dev and disps.device.type == dev
+        out[dev] = (poses.cpu(), disps.cpu())
+    rot, _ = pose_errors(out["cuda"][0], pb.poses)
+    assert float(rot.max()) < 1e-3  # converged on the GPU too
+    torch.testing.assert_close(out["cuda"][0], out["cpu"][0], atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(out["cuda"][1], out["cpu"][1], atol=1e-6, rtol=1e-5)
+
+
+def test_consistent_depth_on_cuda_matches_cpu():
+    seq = generate(SceneConfig(height=120, width=160, frames=10, seed=0, dynamic=1))
+    init = simulate_ba_init(seq.depth, factor=8, noise=0.15, scale_jitter=0.1, seed=0)
+    static = 1.0 - seq.dynamic_mask[:, ::8, ::8].astype(np.float32)
+    depth = {}
+    for dev in ("cpu", "cuda"):
+        cfg = CVDConfig(stage1_iters=30, stage2_iters=30, device=dev)
+        depth[dev] = optimize_depth(seq.rgb, seq.c2w, seq.intrinsics, init, static, cfg).depth
+    # Float32 reductions differ in order between devices; Adam carries that along a little.
+    rel = np.abs(depth["cuda"] / depth["cpu"] - 1)
+    assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 2e-2
