@@ -168,3 +168,22 @@ def test_keyframes_the_corners_cannot_place_raise_a_warning(caplog):
         res, _ = estimate_poses(frames, calib, cfg, progress=False)
     assert res.counts["placed_by_motion_model"] >= 10 and "placed_by_corners" not in res.counts
     assert "barely overlap" in caplog.text
+
+
+def test_devices_this_machine_lacks_are_refused_up_front():
+    import torch
+
+    from wildpose.errors import InputError
+    from wildpose.runtime import check_device
+
+    assert check_device("cpu") == "cpu"
+    with pytest.raises(InputError, match="only cpu, cuda and mps"):
+        check_device("meta")
+    with pytest.raises(InputError, match="unknown device 'gpu0'"):
+        PoseConfig(device="gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="CUDA is not available"):
+            PoseConfig(device="cuda")
+    else:
+        with pytest.raises(InputError, match="CUDA device"):
+            check_device(f"cuda:{torch.cuda.device_count()}")

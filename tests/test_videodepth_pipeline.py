@@ -170,6 +170,14 @@ def test_cli_runs_the_depth_stage_alone(done, tmp_path, capsys):
     assert "pose folder not found" in capsys.readouterr().err
     assert main(["--pose-dir", str(folder), "--overwrite", "--depth-every", "0", "--quiet"]) == 2
     assert "--depth-every" in capsys.readouterr().err
+    # --device reaches the optimiser, and one this machine lacks is refused up front.
+    from videodepth.cli import build_parser, depth_config
+
+    assert depth_config(build_parser().parse_args(["--device", "cpu"])).cvd.device == "cpu"
+    before = (folder / "depth.npz").read_bytes()
+    assert main(["--pose-dir", str(folder), "--overwrite", "--device", "tpu:7", "--quiet"]) == 2
+    assert "unknown device 'tpu:7'" in capsys.readouterr().err
+    assert (folder / "depth.npz").read_bytes() == before
 
 
 def test_exr_export_holds_the_float_depth(done):

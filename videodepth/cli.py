@@ -51,6 +51,15 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def depth_config(args) -> DepthStageConfig:
+    """The depth stage's settings from wp-depth's arguments."""
+    cvd = CVDConfig(stage1_iters=args.cvd_iters[0], stage2_iters=args.cvd_iters[1],
+                    window=args.window, device=args.device)
+    return DepthStageConfig(cvd=cvd, mesh=args.mesh, mesh_formats=args.mesh_formats,
+                            exports=args.export, preview=not args.no_preview,
+                            every=args.depth_every)
+
+
 def _example_scene():
     """A generated dynamic scene: (frames [N, H, W, 3] uint8, intrinsics [4])."""
     from wildpose.synth import SceneConfig, generate
@@ -66,11 +75,7 @@ def main(argv=None) -> int:
     tune_allocator()
     progress = not args.quiet
     try:
-        cfg = DepthStageConfig(cvd=CVDConfig(stage1_iters=args.cvd_iters[0],
-                                             stage2_iters=args.cvd_iters[1], window=args.window),
-                               mesh=args.mesh, mesh_formats=args.mesh_formats,
-                               exports=args.export, preview=not args.no_preview,
-                               every=args.depth_every)
+        cfg = depth_config(args)
         t = time.perf_counter()
         prior = dict(depth_prior=args.depth_prior, depth_scale=args.depth_scale)
         if args.pose_dir:

@@ -47,6 +47,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from wildpose.errors import InputError
+from wildpose.runtime import check_device
 
 from .flow import DISFlow, FlowConfig, FlowProvider, StepFlows, compute_step_flows
 
@@ -141,6 +142,8 @@ class CVDConfig:
             raise InputError(f"si_scale must be in [0, 1], got {self.si_scale}")
         if not 0 < self.u_init_max <= 1:
             raise InputError(f"u_init_max must be in (0, 1], got {self.u_init_max}")
+        if self.device is not None:
+            check_device(self.device)
 
 
 @dataclass

@@ -20,6 +20,7 @@ from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, Residual
 from .io import (Calibration, FileDepthPrior, FrameSource, OutputFolder, PoseResult, Preprocessor,
                  frames_from_arrays, open_source, write_pose_outputs)
 from .io.config import config_from_mapping
+from .runtime import check_device
 from .tracker.config import TrackerConfig
 from .tracker.tracker import Tracker, TrackResult
 
@@ -48,6 +49,9 @@ class PoseConfig:
     on a machine whose cores are busy with other work."""
     dis: DISConfig = field(default_factory=DISConfig)
     mask: MaskConfig = field(default_factory=MaskConfig)
+
+    def __post_init__(self) -> None:
+        check_device(self.device)
 
 
 def _frontend(cfg: PoseConfig) -> tuple[UpdateOperator, MotionMasker, int]:

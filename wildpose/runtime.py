@@ -5,6 +5,8 @@ from __future__ import annotations
 import ctypes
 import platform
 
+from .errors import InputError
+
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
 
@@ -27,3 +29,26 @@ def tune_allocator() -> bool:
     # 1 GiB: no tensor of ours reaches it; the trim threshold keeps the freed top of the
     # heap mapped as well.
     return bool(mallopt(_M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
+
+
+def check_device(name: str) -> str:
+    """``name`` if it is a torch device this machine has (``cpu``, ``cuda``, ``cuda:1``,
+    ``mps``); an InputError naming the problem otherwise, before any work is done."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as e:
+        raise InputError(f"unknown device {name!r} (use cpu, cuda, cuda:N): {e}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"device {name!r}: CUDA is not available on this machine (torch "
+                             f"{torch.__version__}); use --device cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise InputError(f"device {name!r}: this machine has {torch.cuda.device_count()} "
+                             "CUDA device(s)")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise InputError(f"device {name!r}: MPS is not available on this machine")
+    elif device.type not in ("cpu", "cuda", "mps"):
+        raise InputError(f"device {name!r}: only cpu, cuda and mps are supported")
+    return name

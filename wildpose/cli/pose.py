@@ -35,7 +35,9 @@ def add_input_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--frontend", choices=["classical", "learned"], default="classical")
     ap.add_argument("--weights", help="wildpose_v0.pth (learned frontend)")
     ap.add_argument("--backbone", help="MASt3R checkpoint (learned frontend)")
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--device", default="cpu",
+                    help="torch device (cpu, cuda, cuda:1, ...) of the learned frontend and, in "
+                         "wp-depth, of the depth optimiser (the classical frontend runs on the CPU)")
     ap.add_argument("--threads", type=int, default=1,
                     help="CPU threads for torch (0: torch's default)")
     ap.add_argument("--no-masks", action="store_true", help="do not weight BA by motion masks")
