@@ -50,6 +50,10 @@ def _parser() -> argparse.ArgumentParser:
     depth.add_argument("--min-depth", type=float)
     depth.add_argument("--max-depth", type=float)
     depth.add_argument("--cap", type=float, help="clip aligned predictions to this depth [m]")
+    depth.add_argument("--track-all-frames", action="store_true",
+                       help="run the pipeline on every frame and give depth to every stride-th "
+                            "(wp-depth --depth-every; not the paper's protocol, which feeds the "
+                            "strided frames)")
 
     sub.add_parser("protocols", help="list benchmark protocols")
     pub = sub.add_parser("published", help="print the paper's numbers of one table")
@@ -77,7 +81,8 @@ def _run(args) -> Path:
     dc = DepthEvalConfig(pick(args.alignment, protocol.alignment), pick(args.min_depth, protocol.min_depth),
                          pick(args.max_depth, protocol.max_depth), pick(args.cap, protocol.cap),
                          pick(args.stride, protocol.stride))
-    return runner.run_depth_benchmark(protocol, args.root, out, depth_config=dc, **kw)
+    return runner.run_depth_benchmark(protocol, args.root, out, depth_config=dc,
+                                      track_all_frames=args.track_all_frames, **kw)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -247,8 +247,10 @@ def depth_error_image(path: Path, gt: np.ndarray, aligned: np.ndarray, config: D
     atomic_write_bytes(path, buf.tobytes())
 
 
-def write_depth_report(folder: Path, protocol: Protocol, results, config: DepthEvalConfig) -> None:
-    """Write the depth report files (see module docstring) into ``folder``."""
+def write_depth_report(folder: Path, protocol: Protocol, results, config: DepthEvalConfig,
+                       extra_notes: tuple[str, ...] = ()) -> None:
+    """Write the depth report files (see module docstring) into ``folder``; ``extra_notes``
+    are added to the table's notes (e.g. how the frames were tracked)."""
     folder = Path(folder)
     header = ["Method", "Abs.Rel. \u2193", "Log-RMSE \u2193", "\u03b4<1.25 [%] \u2191"]
     md, rows_csv = [], []
@@ -271,6 +273,7 @@ def write_depth_report(folder: Path, protocol: Protocol, results, config: DepthE
         notes.append(f"\u2020 average over the {len(results)} of {len(protocol.sequences)} sequences evaluated.")
     if protocol.assumed:
         notes.append(f"Protocol assumption: {protocol.assumed}.")
+    notes.extend(extra_notes)
     atomic_write_text(folder / "table.md", f"# {protocol.name}: video depth\n\n" + markdown_table(header, md)
                       + "\n" + "\n".join(f"- {n}" for n in notes) + "\n")
     atomic_write_text(folder / "table.csv", _csv_text(["method", "abs_rel", "log_rmse", "delta1_percent"], rows_csv))

@@ -283,6 +283,27 @@ def _obtain(protocol, root, name, stride, pred_dir, pipeline, default_hook, tmp,
     return seq, read_prediction(folder, need_depth=need_depth), timing
 
 
+def _obtain_tracking_all(protocol, root, name, stride, tmp, config, dataset_options):
+    """The protocol's strided frames, with depth from the default pipeline run on every frame
+    of the range and told to compute depth for every ``stride``-th one."""
+    from videodepth.pipeline import VideoDepthConfig
+    from wildpose.io.config import config_from_mapping
+
+    full = _load_selected(protocol, root, name, 1, dataset_options)
+    seq = full.subset(np.arange(0, len(full), stride))
+    cfg = config_from_mapping(VideoDepthConfig, config)
+    cfg = replace(cfg, depth=replace(cfg.depth, every=stride))
+    folder = tmp / "predictions" / seq.name.replace("/", "_")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    timing = _run_pipeline(resolve_pipeline(DEPTH_PIPELINE), full, folder, cfg)
+    pred = read_prediction(folder, need_depth=True)
+    fi = pred.depth_frame_indices
+    if (fi % stride).any():
+        raise InputError(f"{folder}/depth.npz: frame_indices are not every {stride}-th frame")
+    pred.depth_frame_indices = fi // stride  # positions among the strided frames
+    return seq, pred, timing
+
+
 def run_pose_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequences=None,
                        pred_dir: Path | None = None, pipeline: str | Pipeline | None = None,
                        config=None, alignment: str | None = None, max_gap: float | None = None,
@@ -325,22 +346,39 @@ def run_pose_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequenc
 def run_depth_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequences=None,
                         pred_dir: Path | None = None, pipeline: str | Pipeline | None = None,
                         config=None, depth_config: DepthEvalConfig | None = None,
-                        dataset_options: dict | None = None, overwrite: bool = False) -> Path:
-    """Evaluate video depth (default: the protocol's stride, valid range and alignment)."""
+                        dataset_options: dict | None = None, overwrite: bool = False,
+                        track_all_frames: bool = False) -> Path:
+    """Evaluate video depth (default: the protocol's stride, valid range and alignment).
+
+    With ``track_all_frames`` the default pipeline runs on every frame of the protocol's
+    range and computes depth for every stride-th one (``wp-depth --depth-every``), which
+    are scored as usual; the paper's protocol feeds the strided frames instead.
+    """
     from eval.report import write_depth_report
 
     depth_config = depth_config or DepthEvalConfig(protocol.alignment, protocol.min_depth,
                                                    protocol.max_depth, protocol.cap, protocol.stride)
+    stride = depth_config.stride
+    if track_all_frames and (pred_dir is not None or pipeline not in (None, DEPTH_PIPELINE)):
+        raise InputError("tracking all frames (--track-all-frames) runs the default depth "
+                         "pipeline; it cannot apply to --pred folders or another --pipeline")
     tmp = _prepare_out(out_dir, overwrite)
     try:
         results = []
         for name in _sequences(protocol, sequences):
-            seq, pred, timing = _obtain(protocol, root, name, depth_config.stride, pred_dir, pipeline,
-                                        DEPTH_PIPELINE, tmp, config, dataset_options or {}, True)
+            if track_all_frames:
+                seq, pred, timing = _obtain_tracking_all(protocol, root, name, stride, tmp, config,
+                                                         dataset_options or {})
+            else:
+                seq, pred, timing = _obtain(protocol, root, name, stride, pred_dir, pipeline,
+                                            DEPTH_PIPELINE, tmp, config, dataset_options or {}, True)
             res = evaluate_depth_prediction(seq, pred, depth_config, protocol)
             res.timing = timing
             results.append(res)
-        write_depth_report(tmp, protocol, results, depth_config)
+        notes = (f"All frames tracked, depth for 1 frame in {stride} (wp-depth --depth-every "
+                 f"{stride}); the paper's protocol feeds the strided frames.",) \
+            if track_all_frames else ()
+        write_depth_report(tmp, protocol, results, depth_config, notes)
         return _finish_out(tmp, Path(out_dir))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

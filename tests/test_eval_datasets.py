@@ -32,6 +32,9 @@ def test_tum_layout_association_depth_and_names(tmp_path):
     assert np.all(d[:4] == 0) and np.allclose(d[4:], 1.5)
     rgb = next(seq.frames([1]))
     assert rgb.shape == (24, 32, 3) and rgb.dtype == np.uint8 and rgb[0, 0, 2] == 10  # BGR -> RGB
+    sub = seq.subset([1, 3, 5]).subset([1, 2])  # indices stay those of the full sequence
+    assert list(sub.meta["source_indices"]) == [3, 5]
+    np.testing.assert_allclose(sub.timestamps, t[[3, 5]])
     assert tum.canonical_name("f3/whs") == "rgbd_dataset_freiburg3_walking_halfsphere"
     assert datasets.list_sequences("tum", tmp_path) == ["rgbd_dataset_freiburg1_desk"]
     fr3 = tmp_path / "rgbd_dataset_freiburg3_walking_xyz"

@@ -188,6 +188,15 @@ def test_depth_benchmark_runs_the_default_pipeline(tmp_path, capsys):
     row = _rows(tmp_path / "r" / "per_sequence.csv")[0]
     assert int(row["frames"]) == 8 and float(row["coverage"]) == 1.0
     assert 0 < float(row["abs_rel"]) < 1 and 0 < float(row["delta1"]) <= 1
+    # All 16 frames tracked, depth for the same 8 (wp-depth --depth-every 2).
+    assert main(args + ["--out", str(tmp_path / "r3"), "--track-all-frames"]) == 0
+    row = _rows(tmp_path / "r3" / "per_sequence.csv")[0]
+    assert int(row["frames"]) == 8 and float(row["coverage"]) == 1.0
+    assert 0 < float(row["abs_rel"]) < 1
+    assert "All frames tracked, depth for 1 frame in 2" in (tmp_path / "r3" / "table.md").read_text()
+    assert main(args + ["--out", str(tmp_path / "r4"), "--track-all-frames", "--pred",
+                        str(tmp_path)]) == 2
+    assert "--track-all-frames" in capsys.readouterr().err
     fast.write_text("depth: {cvd: {stage_1_iters: 10}}\n")
     assert main(args + ["--out", str(tmp_path / "r2")]) == 2
     assert "unknown setting(s) stage_1_iters" in capsys.readouterr().err

@@ -152,10 +152,12 @@ class Sequence:
             raise InputError(f"sequence {self.name!r}: frame index out of range 0..{len(self) - 1} "
                              f"(got {idx.min()}..{idx.max()})")
         pick = lambda xs: None if xs is None else [xs[i] for i in idx]  # noqa: E731
+        source = self.meta.get("source_indices")  # a subset of a subset keeps the original indices
         return replace(self, frame_paths=pick(self.frame_paths), timestamps=self.timestamps[idx],
                        gt_c2w=self.gt_c2w[idx], depth_paths=pick(self.depth_paths),
                        mask_paths=pick(self.mask_paths),
-                       meta={**self.meta, "source_indices": idx})
+                       meta={**self.meta, "source_indices": idx if source is None
+                             else np.asarray(source)[idx]})
 
 
 def attach_masks(seq: Sequence, folder: Path, suffix: str = ".png") -> Sequence:
