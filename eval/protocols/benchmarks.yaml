@@ -236,3 +236,21 @@ kitti:
   source: "project test data (KITTI odometry 06, frames 0-50)"
   sequences:
     - {id: kitti-06-first51, column: "06 (0-50)"}
+
+hololens_depth:
+  command: depth
+  dataset: deepvideomvs
+  table: null
+  metric: depth
+  alignment: median_scale_shift
+  min_depth: 0.1
+  max_depth: 100.0
+  cap: null
+  unit: m
+  resolution: [384, 512]
+  stride: 10
+  frames: null
+  max_gap: 0.001
+  source: "project test data (DeepVideoMVS sample), Bonn depth protocol's settings"
+  sequences:
+    - {id: hololens-000, column: hololens-000}
