@@ -1,6 +1,7 @@
 """Pose-stage accuracy and speed through the wp-pose code path.
 
     python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic] [--rgbd] [--simulated-prior]
+                                        [--segments 0:90 90:180 ...]
 
 Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
 kitti-06-first51 (driving); generator sequences with exact ground truth for the dynamic
@@ -69,6 +70,34 @@ def hololens(tmp: Path, priors: list[str]) -> dict:
     return res
 
 
+def hololens_segments(tmp: Path, segments: list[str]) -> dict:
+    """ATE of hololens frame ranges ``A:B`` (end excluded), each tracked from scratch: the
+    quick check of a tracker change before the full run, whose number is one draw from a
+    wide spread."""
+    root = SHARED / "hololens-000"
+    gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
+    res = {}
+    for seg in segments:
+        a, b = (int(v) for v in seg.split(":"))
+        out = tmp / f"hololens_{a}_{b}"
+        elapsed = run_cli([str(root / "rgb"), "--intrinsics", str(root / "K.txt"), "--start", str(a),
+                           "--end", str(b), "--out", str(out)])
+        _, est = read_tum(out / "trajectory.tum")
+        res[seg] = {"ate_m": ate(est, gt[a:b]).rmse, "fps": (b - a) / elapsed}
+    return {"hololens_segments": res,
+            "hololens_segments_mean_ate_m": float(np.mean([r["ate_m"] for r in res.values()]))}
+
+
+def _segment(text: str) -> str:
+    try:
+        a, b = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a segment is START:END (frame indices), got {text!r}")
+    if not 0 <= a < b - 1 or b > 373:
+        raise argparse.ArgumentTypeError(f"segment {text!r} must satisfy 0 <= START < END - 1, END <= 373")
+    return text
+
+
 def kitti(tmp: Path) -> dict:
     root = SHARED / "kitti-06-first51"
     # calib.txt: one 3x4 projection matrix per line (optionally "P0:"-labelled); P0 = left.
@@ -112,6 +141,9 @@ def main() -> int:
                     help="also run hololens with its sensor depth as the depth prior")
     ap.add_argument("--simulated-prior", action="store_true",
                     help="also run hololens with a simulated mono-depth prior")
+    ap.add_argument("--segments", type=_segment, nargs="+", default=[], metavar="A:B",
+                    help="also track these hololens frame ranges from scratch (e.g. 0:90 90:180 "
+                         "180:270 270:373)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 5])
     args = ap.parse_args()
     out: dict = {}
@@ -119,6 +151,8 @@ def main() -> int:
         tmp = Path(d)
         if not args.skip_real and SHARED.is_dir():
             out.update(hololens(tmp, ["sensor"] * args.rgbd + ["simulated"] * args.simulated_prior))
+            if args.segments:
+                out.update(hololens_segments(tmp, args.segments))
             out.update(kitti(tmp))
         if not args.skip_synthetic:
             ratios, ious, penalties = [], [], []
