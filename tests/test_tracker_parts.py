@@ -91,12 +91,19 @@ def test_motion_mask_keeps_the_moving_region_and_ba_drops_its_border():
         moving[:, None].float(), 5, 1, 2)[:, 0].bool()].any()
 
 
+def _chain(loc, images):
+    chain = loc.chain(loc.describe(images[0]))
+    for image in images[1:]:
+        loc.extend(chain, loc.describe(image))
+    return chain
+
+
 def test_warmup_geometry_from_corners_ignores_moving_objects():
     seq = generate(SceneConfig(height=240, width=320, frames=60, motion="handheld", dynamic=3,
                                coverage=0.3, seed=5))
     frames = [0, 12, 23, 35, 47, 54, 58]
     loc = KeyframeLocator(seq.intrinsics)
-    geo = loc.initialize([loc.describe(seq.rgb[k]) for k in frames])
+    geo = loc.initialize(_chain(loc, [seq.rgb[k] for k in frames]))
     assert geo is not None and len(geo.w2c) >= 5
     gt = np.linalg.inv(seq.c2w[frames]) @ seq.c2w[frames[0]]
     far = len(geo.w2c) - 1
@@ -115,7 +122,7 @@ def test_warmup_geometry_is_refused_under_pure_rotation():
     seq = generate(SceneConfig(height=240, width=320, frames=12, motion="rotation", dynamic=0,
                                speed_px=6, seed=4))
     loc = KeyframeLocator(seq.intrinsics)
-    assert loc.initialize([loc.describe(seq.rgb[k]) for k in (0, 4, 8, 11)]) is None
+    assert loc.initialize(_chain(loc, [seq.rgb[k] for k in (0, 4, 8, 11)])) is None
 
 
 def test_min3x3_is_the_exact_minimum_filter():
@@ -281,3 +288,30 @@ def test_a_refinement_stays_only_if_no_keyframe_agrees_worse():
     refined = torch.tensor([0.03, 0.025, 0.03, 0.03, inf, inf, inf])
     frame = torch.tensor([0, 0, 1, 1, 2, 2, 3])
     assert keeps_refinement(interpolated, refined, frame, 4).tolist() == [False, True, True, False]
+
+
+def test_warmup_ends_where_a_fast_turn_leaves_its_corners(shared_data):
+    # From frame 180, hololens-000 turns by up to 15 degrees a frame: the first keyframe's
+    # corners are gone by the fifth keyframe. A warm-up over all eight keyframes, four of
+    # them starting from constant velocity, settled in a wrong basin (here 0.36 m against
+    # 0.12 m; 1.08 against 0.12 m on frames 180-270).
+    from eval.metrics.trajectory import ate
+    from wildpose.io import open_source, parse_intrinsics
+    from wildpose.pipeline import PoseConfig, estimate_poses
+
+    root = shared_data / "hololens-000"
+    gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)[180:225]
+    calib = parse_intrinsics(file=str(root / "K.txt"))
+    errors = {}
+    for min_tracks in (60, 0):
+        cfg = PoseConfig()
+        cfg.tracker.warmup_min_tracks = min_tracks
+        cfg.tracker.loop_closure = False
+        res, _ = estimate_poses(open_source(str(root / "rgb"), start=180, end=225), calib, cfg,
+                                progress=False)
+        errors[min_tracks] = ate(res.c2w, gt).rmse
+        if min_tracks:
+            assert res.counts["warmup_ended_by_corners"] == 4
+        else:
+            assert "warmup_ended_by_corners" not in res.counts
+    assert errors[60] < 0.15 and errors[0] > 2.5 * errors[60], errors

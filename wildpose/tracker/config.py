@@ -26,7 +26,14 @@ class TrackerConfig:
     carry the scale across wide keyframe gaps; without it, hololens-000 went 0.82 -> 0.22 m
     and KITTI 8.7 -> 1.3 m with 1.5 / 2.0 (BENCHMARKS.md)."""
     warmup: int = 8
-    """Keyframes collected before the first BA."""
+    """Keyframes collected before the first BA, at most."""
+    warmup_min: int = 4
+    """The warm-up may start with this few keyframes, when ``warmup_min_tracks`` says so."""
+    warmup_min_tracks: int = 60
+    """The warm-up starts without a new keyframe that fewer corners of its first keyframe
+    than this reach (what its two-view geometry needs: twice TwoViewConfig.min_inliers).
+    A fast turn does that; on hololens-000 from frame 180 the fifth keyframe keeps 33 of
+    337, while KITTI's forward motion keeps 89 of 600 into the seventh (0: off)."""
     keyframe_thresh: float = 4.0
     """Frame distance below which the second-newest keyframe is redundant and removed
     (DROID-SLAM's TUM value 2.0 as the old half-unit distance measured it)."""

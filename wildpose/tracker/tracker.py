@@ -122,7 +122,7 @@ class Tracker:
         self.locator = KeyframeLocator(intrinsics, self.cfg.two_view) if self.cfg.two_view else None
         self._newest_view = None  # the newest keyframe's corners (a TwoView)
         self._keypoints = {}  # input frame index -> Keypoints of each keyframe, for revisits
-        self._warmup_views = []  # the warm-up keyframes' corners
+        self._warmup_chain = None  # the warm-up keyframes' corners (a CornerChain)
         self.initialized = False
         self.frames: list[tuple[int, float]] = []
         self.pair_state: dict[tuple[int, int], tuple[dict, dict]] = {}
@@ -199,6 +199,9 @@ class Tracker:
             depth = self.depth_prior.depth(frame_index, img)
             if depth is not None:
                 prior = prior_disparity(depth.float().cpu(), self.h, self.w)
+        view = self.locator.describe(image) if self.locator is not None else None
+        if not self.initialized and view is not None:
+            self._extend_warmup(view)  # may run the warm-up on the keyframes so far
         n = len(self.store)
         if prior is not None and (prior > 0).any():
             disp = torch.where(prior > 0, prior, prior[prior > 0].median())
@@ -206,11 +209,8 @@ class Tracker:
             disp = torch.full((self.h, self.w), float(self.store.disps[-3:].median()))
         else:
             disp = None
-        view = self.locator.describe(image) if self.locator is not None else None
         pose = self._initial_pose(frame_index, view) if n else None
         self._newest_view = view
-        if not self.initialized and view is not None:
-            self._warmup_views.append(view)
         if view is not None and view.keypoints is not None:
             self._keypoints[int(frame_index)] = view.keypoints
         self.store.append(frame_index, timestamp, feats, pose=pose, disp=disp, prior=prior)
@@ -247,14 +247,31 @@ class Tracker:
         self._rounds(self.cfg.warmup_iters, t0=1)
         self.initialized = True
 
+    def _extend_warmup(self, view) -> None:
+        """Follow the warm-up's corners into a new keyframe's view; if they barely reach it,
+        start the warm-up without it (the keyframe is then the frontend's first): after a
+        fast turn it could only start from constant velocity, which puts the warm-up in a
+        wrong basin (hololens-000 from frame 180: 1.08 m with 8 keyframes, 4 of them so
+        placed, against 0.12 m)."""
+        chain, cfg = self._warmup_chain, self.cfg
+        if chain is None:
+            self._warmup_chain = self.locator.chain(view)
+            return
+        self.locator.extend(chain, view)
+        if len(self.store) >= cfg.warmup_min and chain.reach < cfg.warmup_min_tracks:
+            for part in (chain.views, chain.tracks, chain.alive):
+                part.pop()
+            self.counts["warmup_ended_by_corners"] = len(self.store)
+            self._initialize()
+
     def _start_from_corners(self):
         """Start the warm-up from two-view geometry of tracked corners where they determine
         it: BA from constant-velocity poses and constant disparities can settle in a wrong
         basin when moving objects cover much of the view."""
-        views, self._warmup_views = self._warmup_views, []
-        if self.locator is None or len(views) != len(self.store):
+        chain, self._warmup_chain = self._warmup_chain, None
+        if self.locator is None or chain is None or len(chain.views) != len(self.store):
             return
-        geo = self.locator.initialize(views)
+        geo = self.locator.initialize(chain)
         if geo is None:
             log.debug("warm-up: corners do not determine the two-view geometry")
             return

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["TwoViewConfig", "TwoView", "Keypoints", "KeyframeLocator", "WarmupGeometry"]
+__all__ = ["TwoViewConfig", "TwoView", "Keypoints", "CornerChain", "KeyframeLocator",
+           "WarmupGeometry"]
 
 
 @dataclass
@@ -91,6 +92,22 @@ class TwoView:
     gray: np.ndarray
     corners: np.ndarray
     keypoints: Keypoints | None = None
+
+
+@dataclass
+class CornerChain:
+    """The first view's corners followed through the later views, one view at a time
+    (consecutive LK, checked both ways): per view, the positions [n, 2] and which corners
+    [n] survived every step up to it."""
+
+    views: list[TwoView]
+    tracks: list[np.ndarray]
+    alive: list[np.ndarray]
+
+    @property
+    def reach(self) -> int:
+        """Corners of the first view still tracked into the newest one."""
+        return int(self.alive[-1].sum())
 
 
 class KeyframeLocator:
@@ -171,25 +188,35 @@ class KeyframeLocator:
         pose = self._pnp(rays / d[ok, None], pb[ok], min_inliers)
         return None if pose is None else (pose[:3, :3], pose[:3, 3])
 
-    def initialize(self, views: list[TwoView]) -> WarmupGeometry | None:
-        """Relative poses of the warm-up keyframes ``views`` (in order) without any map.
+    def chain(self, view: TwoView) -> CornerChain:
+        """A :class:`CornerChain` starting at ``view``."""
+        corners = view.corners.astype(np.float32)
+        return CornerChain([view], [corners], [np.ones(len(corners), bool)])
 
-        Corners of the first view are tracked through the others (consecutive LK, checked
-        both ways). The essential matrix between the first view and the furthest one that
-        enough corners reach gives two poses and the triangulated corners; PnP places the
-        views in between, which also decide which corners are static (:meth:`_multi_view`).
-        None when the corners do not determine it (too few, fewer than three views, or too
-        little parallax: a camera that mostly turns).
+    def extend(self, chain: CornerChain, view: TwoView) -> None:
+        """Follow ``chain``'s corners into the next view (in place)."""
+        if len(chain.tracks[-1]):
+            nxt, ok = self._follow(chain.views[-1].gray, view.gray, chain.tracks[-1])
+        else:
+            nxt, ok = chain.tracks[-1], np.zeros(0, bool)
+        chain.views.append(view)
+        chain.tracks.append(nxt)
+        chain.alive.append(chain.alive[-1] & ok)
+
+    def initialize(self, chain: CornerChain) -> WarmupGeometry | None:
+        """Relative poses of the warm-up keyframes (``chain``'s views, in order) without
+        any map.
+
+        The essential matrix between the first view and the furthest one that enough of
+        the chain's corners reach gives two poses and the triangulated corners; PnP places
+        the views in between, which also decide which corners are static
+        (:meth:`_multi_view`). None when the corners do not determine it (too few, fewer
+        than three views, or too little parallax: a camera that mostly turns).
         """
         cfg = self.cfg
+        views, tracks, alive = chain.views, chain.tracks, chain.alive
         if len(views) < 3 or len(views[0].corners) < cfg.min_inliers:
             return None
-        tracks = [views[0].corners.astype(np.float32)]
-        alive = [np.ones(len(tracks[0]), bool)]
-        for a, b in zip(views[:-1], views[1:]):
-            nxt, ok = self._follow(a.gray, b.gray, tracks[-1])
-            tracks.append(nxt)
-            alive.append(alive[-1] & ok)
         # The furthest view has the most parallax; nearer ones are tried when its geometry
         # is undetermined. At least one view in between checks the two ends' geometry.
         for m in (k for k in range(len(views) - 1, 1, -1) if alive[k].sum() >= cfg.min_inliers):
