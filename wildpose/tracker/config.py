@@ -30,10 +30,16 @@ class TrackerConfig:
     warmup_min: int = 4
     """The warm-up may start with this few keyframes, when ``warmup_min_tracks`` says so."""
     warmup_min_tracks: int = 60
-    """The warm-up starts without a new keyframe that fewer corners of its first keyframe
-    than this reach (what its two-view geometry needs: twice TwoViewConfig.min_inliers).
-    A fast turn does that; on hololens-000 from frame 180 the fifth keyframe keeps 33 of
-    337, while KITTI's forward motion keeps 89 of 600 into the seventh (0: off)."""
+    """The warm-up starts early, without the new keyframe, when fewer corners of its first
+    keyframe than this reach that keyframe (what its two-view geometry needs: twice
+    TwoViewConfig.min_inliers) and ``warmup_fast_loss`` says they were lost fast. On
+    hololens-000 from frame 180 the fifth keyframe keeps 33 of 337, while KITTI's forward
+    motion keeps 89 of 600 into the seventh (0: off)."""
+    warmup_fast_loss: float = 0.25
+    """Fraction of the corners lost per input frame since the previous keyframe above which
+    a loss counts as fast: a fast turn (hololens-000: 70 % from frame 183 to 184, 43 % from
+    95 to 96), not a slow camera whose keyframes are far apart (the built-in example: 9 % a
+    frame over 9 frames, where constant velocity places the keyframe well)."""
     keyframe_thresh: float = 4.0
     """Frame distance below which the second-newest keyframe is redundant and removed
     (DROID-SLAM's TUM value 2.0 as the old half-unit distance measured it)."""

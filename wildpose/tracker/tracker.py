@@ -201,7 +201,7 @@ class Tracker:
                 prior = prior_disparity(depth.float().cpu(), self.h, self.w)
         view = self.locator.describe(image) if self.locator is not None else None
         if not self.initialized and view is not None:
-            self._extend_warmup(view)  # may run the warm-up on the keyframes so far
+            self._extend_warmup(view, frame_index)  # may run the warm-up on the keyframes so far
         n = len(self.store)
         if prior is not None and (prior > 0).any():
             disp = torch.where(prior > 0, prior, prior[prior > 0].median())
@@ -247,18 +247,24 @@ class Tracker:
         self._rounds(self.cfg.warmup_iters, t0=1)
         self.initialized = True
 
-    def _extend_warmup(self, view) -> None:
-        """Follow the warm-up's corners into a new keyframe's view; if they barely reach it,
-        start the warm-up without it (the keyframe is then the frontend's first): after a
-        fast turn it could only start from constant velocity, which puts the warm-up in a
-        wrong basin (hololens-000 from frame 180: 1.08 m with 8 keyframes, 4 of them so
-        placed, against 0.12 m)."""
+    def _extend_warmup(self, view, frame_index: int) -> None:
+        """Follow the warm-up's corners into a new keyframe's view. If they barely reach it
+        and were lost fast, start the warm-up without it (the keyframe is then the
+        frontend's first): after a fast turn it could only start from constant velocity,
+        which puts the warm-up in a wrong basin (hololens-000 from frame 180: 1.08 m with 8
+        keyframes, 4 of them so placed, against 0.12 m). A slow loss, over a long keyframe
+        gap, is smooth motion that constant velocity follows."""
         chain, cfg = self._warmup_chain, self.cfg
         if chain is None:
             self._warmup_chain = self.locator.chain(view)
             return
+        before = chain.reach
         self.locator.extend(chain, view)
-        if len(self.store) >= cfg.warmup_min and chain.reach < cfg.warmup_min_tracks:
+        if len(self.store) < cfg.warmup_min or chain.reach >= cfg.warmup_min_tracks:
+            return
+        gap = max(1, int(frame_index) - self.store.frame_index[-1])
+        kept_per_frame = (chain.reach / max(before, 1)) ** (1.0 / gap)
+        if kept_per_frame < 1.0 - cfg.warmup_fast_loss:
             for part in (chain.views, chain.tracks, chain.alive):
                 part.pop()
             self.counts["warmup_ended_by_corners"] = len(self.store)
