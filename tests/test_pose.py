@@ -52,6 +52,17 @@ def test_motion_masks_remove_dynamic_outliers(dynamic_scene):
     assert iou > 0.45, f"dynamic-mask IoU {iou}"
 
 
+def test_a_slow_camera_warms_up_on_all_its_keyframes():
+    # The built-in example's scene: keyframes 9 frames apart lose the first keyframe's
+    # corners slowly. Ending the warm-up there (as a fast turn should) cost 1.4 -> 8.6 mm.
+    seq = generate(SceneConfig(height=240, width=320, frames=40, motion="handheld", dynamic=3,
+                               coverage=0.25, seed=7))
+    res, _ = run(seq)
+    assert "warmup_ended_by_corners" not in res.counts
+    err = ate(res.c2w, seq.c2w).rmse
+    assert err < 0.02 * extent(seq.c2w), f"ATE {err} on a {extent(seq.c2w)} trajectory"
+
+
 def test_wp_pose_command_writes_the_output_folder(tmp_path):
     seq = generate(SceneConfig(height=192, width=256, frames=30, motion="lateral", dynamic=1, seed=2))
     scene = tmp_path / "scene"
