@@ -17,7 +17,7 @@ from pathlib import Path
 
 import yaml
 
-from wildpose.errors import WildPoseError
+from wildpose.cli.common import positive_int, run_command
 
 __all__ = ["main"]
 
@@ -45,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
 
     depth = sub.add_parser("depth", help="video depth benchmark")
     common(depth)
-    depth.add_argument("--stride", type=int, help="temporal stride (paper: 10)")
+    depth.add_argument("--stride", type=positive_int, help="temporal stride (paper: 10)")
     depth.add_argument("--alignment", choices=["median_scale_shift", "lstsq_disparity", "scale", "none"])
     depth.add_argument("--min-depth", type=float)
     depth.add_argument("--max-depth", type=float)
@@ -87,31 +87,31 @@ def _run(args) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    return run_command("wp-eval", lambda: _command(args))
+
+
+def _command(args) -> int:
     from eval.protocols import list_protocols, load_protocol, published_table
     from eval.report import markdown_table
 
-    try:
-        if args.command == "protocols":
-            for name in list_protocols():
-                p = load_protocol(name)
-                print(f"{name:16s} {p.command:5s} dataset={p.dataset:12s} sequences={len(p.sequences):2d} "
-                      f"metric={p.metric} unit={p.unit} stride={p.stride} resolution={p.resolution} "
-                      f"table={p.table}")
-            return 0
-        if args.command == "published":
-            t = published_table(args.table)
-            print(f"{t.title} ({t.label}), {t.metric} [{t.unit}]\n")
-            print(markdown_table(["Method", "group", *t.columns],
-                                 [[r.method, r.group, *("-" if v is None else f"{v:g}" for v in r.values)]
-                                  for r in t.rows]))
-            return 0
-        out = _run(args)
-        print((out / "table.md").read_text())
-        print(f"report written to {out}")
+    if args.command == "protocols":
+        for name in list_protocols():
+            p = load_protocol(name)
+            print(f"{name:16s} {p.command:5s} dataset={p.dataset:12s} sequences={len(p.sequences):2d} "
+                  f"metric={p.metric} unit={p.unit} stride={p.stride} resolution={p.resolution} "
+                  f"table={p.table}")
         return 0
-    except WildPoseError as e:
-        print(f"wp-eval: error: {e}", file=sys.stderr)
-        return 2
+    if args.command == "published":
+        t = published_table(args.table)
+        print(f"{t.title} ({t.label}), {t.metric} [{t.unit}]\n")
+        print(markdown_table(["Method", "group", *t.columns],
+                             [[r.method, r.group, *("-" if v is None else f"{v:g}" for v in r.values)]
+                              for r in t.rows]))
+        return 0
+    out = _run(args)
+    print((out / "table.md").read_text())
+    print(f"report written to {out}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import importlib
 import resource
-import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -34,8 +32,8 @@ from eval.metrics.depth import DepthEvalConfig, DepthMetrics, depth_metrics
 from eval.metrics.masks import MaskScores, mask_scores
 from eval.metrics.trajectory import AteResult, RpeResult, associate, ate, ate_scale_normalised, rpe
 from eval.protocols import Protocol
-from wildpose.errors import InputError, MissingInputError, OutputExistsError
-from wildpose.io.outputs import pose_preprocessor, read_pose_outputs
+from wildpose.errors import InputError, MissingInputError
+from wildpose.io.outputs import OutputFolder, pose_preprocessor, read_pose_outputs
 
 __all__ = [
     "DEPTH_PIPELINE", "POSE_PIPELINE", "DepthSequenceResult", "PoseSequenceResult",
@@ -238,19 +236,9 @@ def _depth_to_input(folder: Path):
     return pose_preprocessor(pose).to_input_resolution
 
 
-def _prepare_out(out_dir: Path, overwrite: bool) -> Path:
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise OutputExistsError(f"report folder {out_dir} exists; pass overwrite=True / --overwrite")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-
-
-def _finish_out(tmp: Path, out_dir: Path) -> Path:
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    tmp.rename(out_dir)
-    return out_dir
+def _report_folder(out_dir, overwrite: bool, *inputs) -> OutputFolder:
+    # table.md: what every report holds, so --overwrite replaces only an earlier report.
+    return OutputFolder(out_dir, overwrite=overwrite, marker="table.md", inputs=inputs)
 
 
 def _sequences(protocol: Protocol, sequences) -> list[str]:
@@ -327,8 +315,7 @@ def run_pose_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequenc
 
     if max_gap is not None:
         protocol = replace(protocol, max_gap=max_gap)
-    tmp = _prepare_out(out_dir, overwrite)
-    try:
+    with _report_folder(out_dir, overwrite, root, pred_dir) as tmp:
         results = []
         for name in _sequences(protocol, sequences):
             seq, pred, timing = _obtain(protocol, root, name, protocol.stride, pred_dir, pipeline,
@@ -337,10 +324,7 @@ def run_pose_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequenc
             res.timing = timing
             results.append(res)
         write_pose_report(tmp, protocol, results, alignment=alignment or protocol.alignment)
-        return _finish_out(tmp, Path(out_dir))
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return Path(out_dir)
 
 
 def run_depth_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequences=None,
@@ -362,8 +346,7 @@ def run_depth_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequen
     if track_all_frames and (pred_dir is not None or pipeline not in (None, DEPTH_PIPELINE)):
         raise InputError("tracking all frames (--track-all-frames) runs the default depth "
                          "pipeline; it cannot apply to --pred folders or another --pipeline")
-    tmp = _prepare_out(out_dir, overwrite)
-    try:
+    with _report_folder(out_dir, overwrite, root, pred_dir) as tmp:
         results = []
         for name in _sequences(protocol, sequences):
             if track_all_frames:
@@ -379,7 +362,4 @@ def run_depth_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequen
                  f"{stride}); the paper's protocol feeds the strided frames.",) \
             if track_all_frames else ()
         write_depth_report(tmp, protocol, results, depth_config, notes)
-        return _finish_out(tmp, Path(out_dir))
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return Path(out_dir)

@@ -1,6 +1,10 @@
 """The pose stage end to end on generated scenes with exact ground truth, and wp-pose."""
 
+import json
 import logging
+import os
+import stat
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -82,7 +86,32 @@ def test_wp_pose_command_writes_the_output_folder(tmp_path):
     before = (out / "trajectory.tum").read_bytes()
     assert wp_pose(args) == 2
     assert (out / "trajectory.tum").read_bytes() == before
-    assert wp_pose(args + ["--overwrite"]) == 0
+    # one quoted, comma-separated intrinsics argument is the same as four
+    quoted = [args[0], "--intrinsics", ",".join(map(str, seq.intrinsics)), *args[6:]]
+    assert wp_pose(quoted + ["--overwrite"]) == 0
+    info = json.loads((out / "run.json").read_text())
+    assert info["depth_prior"] is None and "opencv" in info["versions"]
+    assert Path(info["input"]["path"]).is_absolute() and "--overwrite" in info["command_line"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o777 & ~umask
+
+
+def test_overwrite_never_replaces_the_input_or_an_unrelated_folder(tmp_path, capsys):
+    seq = generate(SceneConfig(height=96, width=128, frames=3, motion="linear", dynamic=0, seed=0))
+    scene = write_tum(seq, tmp_path / "scene", video=False)
+    listing = sorted(p.name for p in scene.iterdir())
+    intr = ["--intrinsics", *map(str, seq.intrinsics), "--overwrite", "--quiet"]
+    for out in (scene, tmp_path):  # the input itself, and a folder that holds it
+        assert wp_pose([str(scene), *intr, "--out", str(out)]) == 2
+        assert "holds the input" in capsys.readouterr().err
+    unrelated = tmp_path / "notes"
+    unrelated.mkdir()
+    (unrelated / "todo.txt").write_text("keep me")
+    assert wp_pose([str(scene), *intr, "--out", str(unrelated)]) == 2
+    assert "not an earlier output" in capsys.readouterr().err
+    assert (unrelated / "todo.txt").read_text() == "keep me"
+    assert sorted(p.name for p in scene.iterdir()) == listing
 
 
 @pytest.mark.parametrize("intrinsics,message", [
@@ -110,9 +139,10 @@ def test_frontend_thresh_option_reaches_the_tracker(tmp_path, capsys):
     assert pose_config(ap.parse_args(["v.mp4"])).tracker.frontend_thresh == PoseConfig().tracker.frontend_thresh
     seq = generate(SceneConfig(height=96, width=128, frames=3, motion="linear", dynamic=0, seed=0))
     write_tum(seq, tmp_path / "scene", video=False)
-    code = wp_pose([str(tmp_path / "scene"), "--intrinsics", *map(str, seq.intrinsics),
-                    "--frontend-thresh", "0", "--out", str(tmp_path / "o")])
-    assert code == 2 and "--frontend-thresh" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # argparse refuses it before any work
+        wp_pose([str(tmp_path / "scene"), "--intrinsics", *map(str, seq.intrinsics),
+                 "--frontend-thresh", "0", "--out", str(tmp_path / "o")])
+    assert exit_.value.code == 2 and "--frontend-thresh" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 

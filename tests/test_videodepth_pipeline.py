@@ -168,8 +168,9 @@ def test_cli_runs_the_depth_stage_alone(done, tmp_path, capsys):
     assert (folder / "mesh.obj").is_file() and (folder / "sparse" / "0" / "cameras.txt").is_file()
     assert main(["--pose-dir", str(tmp_path / "missing"), "--quiet"]) == 2
     assert "pose folder not found" in capsys.readouterr().err
-    assert main(["--pose-dir", str(folder), "--overwrite", "--depth-every", "0", "--quiet"]) == 2
-    assert "--depth-every" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # argparse refuses it before any work
+        main(["--pose-dir", str(folder), "--overwrite", "--depth-every", "0", "--quiet"])
+    assert exit_.value.code == 2 and "--depth-every" in capsys.readouterr().err
     # --device reaches the optimiser, and one this machine lacks is refused up front.
     from videodepth.cli import build_parser, depth_config
 

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import time
 from pathlib import Path
 
 from wildpose.errors import WildPoseError
+from wildpose.cli.common import HelpFormatter, positive_int, run_command
 from wildpose.runtime import tune_allocator
 
 from .cvd import CVDConfig
@@ -28,24 +28,24 @@ def _csv(text: str) -> tuple[str, ...]:
 def build_parser() -> argparse.ArgumentParser:
     from wildpose.cli.pose import add_input_arguments
 
-    ap = argparse.ArgumentParser(prog="wp-depth", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_input_arguments(ap)
+    ap = argparse.ArgumentParser(prog="wp-depth", description=__doc__, formatter_class=HelpFormatter)
+    add_input_arguments(ap, input_required=False)
     ap.add_argument("--out", help="output folder (default: <input>_wildpose, or wp_example)")
     ap.add_argument("--pose-dir", help="run only the depth stage on this wp-pose folder")
     ap.add_argument("--example", action="store_true",
                     help="generate a dynamic synthetic scene and process it (also without input)")
     ap.add_argument("--mesh", action="store_true", help="fuse a TSDF mesh (needs Open3D)")
-    ap.add_argument("--mesh-formats", type=_csv, default=("ply",), help="ply,obj,glb")
+    ap.add_argument("--mesh-formats", type=_csv, default=("ply",), help="comma-separated, any of ply,obj,glb (default: ply)")
     ap.add_argument("--export", type=_csv, default=(),
                     help="any of colmap,nerfstudio,exr (exr: float32 depth, needs OpenEXR)")
     ap.add_argument("--no-preview", action="store_true", help="skip preview.mp4")
-    ap.add_argument("--cvd-iters", type=int, nargs=2, metavar=("STAGE1", "STAGE2"),
+    ap.add_argument("--cvd-iters", type=positive_int, nargs=2, metavar=("STAGE1", "STAGE2"),
                     default=(CVDConfig.stage1_iters, CVDConfig.stage2_iters),
-                    help="Adam iterations of the two optimisation stages")
-    ap.add_argument("--window", type=int, default=CVDConfig.window,
+                    help="Adam iterations of the two optimisation stages (default: "
+                         f"{CVDConfig.stage1_iters} {CVDConfig.stage2_iters})")
+    ap.add_argument("--window", type=positive_int, default=CVDConfig.window,
                     help="frames per optimisation window (bounds memory)")
-    ap.add_argument("--depth-every", type=int, default=1, metavar="K",
+    ap.add_argument("--depth-every", type=positive_int, default=1, metavar="K",
                     help="depth for every K-th tracked frame only; the pose stage still tracks "
                          "all frames, which gives better poses than --stride K (default 1)")
     return ap
@@ -71,33 +71,32 @@ def _example_scene():
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="wp-depth: %(message)s")
     tune_allocator()
-    progress = not args.quiet
-    try:
-        cfg = depth_config(args)
-        t = time.perf_counter()
-        prior = dict(depth_prior=args.depth_prior, depth_scale=args.depth_scale)
-        if args.pose_dir:
-            out = Path(args.pose_dir)
-            summary = run_depth(out, None, config=cfg, overwrite=args.overwrite,
-                                progress=progress, **prior)
-        else:
-            from wildpose.cli.pose import calibration, open_input, pose_config
-            from wildpose.pipeline import PoseConfig
+    return run_command("wp-depth", lambda: _run(args), errors=(WildPoseError, OSError, ImportError))
 
-            if args.example or not args.input:
-                (frames, intrinsics), pose_cfg = _example_scene(), PoseConfig()
-                out = Path(args.out or "wp_example")
-            else:
-                frames, intrinsics, pose_cfg = open_input(args), calibration(args), pose_config(args)
-                out = Path(args.out or f"{Path(args.input).with_suffix('')}_wildpose")
-            run_video_depth(frames, intrinsics, out, config=VideoDepthConfig(pose_cfg, cfg),
-                            overwrite=args.overwrite, progress=progress, **prior)
-            summary = json.loads((out / "depth_run.json").read_text())
-    except (WildPoseError, OSError, ImportError) as e:
-        print(f"wp-depth: error: {e}", file=sys.stderr)
-        return 2
+
+def _run(args) -> int:
+    progress = not args.quiet
+    cfg = depth_config(args)
+    t = time.perf_counter()
+    prior = dict(depth_prior=args.depth_prior, depth_scale=args.depth_scale)
+    if args.pose_dir:
+        out = Path(args.pose_dir)
+        summary = run_depth(out, None, config=cfg, overwrite=args.overwrite,
+                            progress=progress, **prior)
+    else:
+        from wildpose.cli.pose import calibration, open_input, pose_config
+        from wildpose.pipeline import PoseConfig
+
+        if args.example or not args.input:
+            (frames, intrinsics), pose_cfg = _example_scene(), PoseConfig()
+            out = Path(args.out or "wp_example")
+        else:
+            frames, intrinsics, pose_cfg = open_input(args), calibration(args), pose_config(args)
+            out = Path(args.out or f"{Path(args.input).with_suffix('')}_wildpose")
+        run_video_depth(frames, intrinsics, out, config=VideoDepthConfig(pose_cfg, cfg),
+                        overwrite=args.overwrite, progress=progress, **prior)
+        summary = json.loads((out / "depth_run.json").read_text())
     tm = summary["timings_s"]
     every = (f" (1 in {summary['every']} of {summary['pose_frames']} tracked)"
              if summary["every"] > 1 else "")

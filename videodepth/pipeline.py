@@ -223,7 +223,8 @@ def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: n
     import torch
     from wildpose.io.depth_prior import FileDepthPrior
 
-    prior = FileDepthPrior(folder, pre, scale=scale)
+    needed = pose.frame_indices[np.union1d(pose.keyframe_indices, positions)]
+    prior = FileDepthPrior(folder, pre, scale=scale, frames=needed)  # checks them all now
     dummy = torch.zeros(1)
 
     def disparity(position: int) -> np.ndarray:

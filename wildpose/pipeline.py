@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import logging
 import platform
+import shlex
 import sys
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 from . import __version__
-from .errors import InputError, OutputExistsError
+from .errors import InputError
 from .frontend.base import DepthPrior, MotionMasker, UpdateOperator
 from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, ResidualMotionMasker
 from .io import (Calibration, FileDepthPrior, FrameSource, OutputFolder, PoseResult, Preprocessor,
@@ -54,18 +56,31 @@ class PoseConfig:
         check_device(self.device)
 
 
-def _frontend(cfg: PoseConfig) -> tuple[UpdateOperator, MotionMasker, int]:
+def _frontend(cfg: PoseConfig) -> tuple[UpdateOperator, MotionMasker]:
     if cfg.frontend == "classical":
-        return DISFlowOperator(cfg.dis), ResidualMotionMasker(cfg.mask), 8
+        return DISFlowOperator(cfg.dis), ResidualMotionMasker(cfg.mask)
     if cfg.frontend == "learned":
         if not cfg.weights or not cfg.backbone:
             raise InputError("the learned frontend needs --weights (wildpose_v0.pth) and "
                              "--backbone (the MASt3R checkpoint)")
         from .frontend.learned import build_learned_frontend
 
-        operator, masker = build_learned_frontend(cfg.weights, cfg.backbone, device=cfg.device)
-        return operator, masker, 16
+        return build_learned_frontend(cfg.weights, cfg.backbone, device=cfg.device)
     raise InputError(f"unknown frontend {cfg.frontend!r}; choose classical or learned")
+
+
+def working_preprocessor(cfg: PoseConfig, calib: Calibration, source: FrameSource) -> Preprocessor:
+    """The frames' undistort-resize-crop to the working resolution (a multiple of 16 for the
+    learned encoder's patches, of 8 otherwise)."""
+    multiple = 16 if cfg.frontend == "learned" else 8
+    return Preprocessor(calib, source.input_size, target_area=cfg.target_area, multiple=multiple)
+
+
+def _as_depth_prior(depth_prior, depth_scale, pre: Preprocessor, source: FrameSource):
+    """A DepthPrior from a folder path (its files checked now, before any tracking)."""
+    if isinstance(depth_prior, (str, Path)):
+        return FileDepthPrior(depth_prior, pre, source=source, scale=depth_scale)
+    return depth_prior
 
 
 def _as_source(frames, timestamps) -> FrameSource:
@@ -89,10 +104,9 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     source.check_min_frames(2)
-    operator, masker, multiple = _frontend(cfg)
-    pre = Preprocessor(calib, source.input_size, target_area=cfg.target_area, multiple=multiple)
-    if isinstance(depth_prior, (str, Path)):
-        depth_prior = FileDepthPrior(depth_prior, pre, source=source, scale=depth_scale)
+    pre = working_preprocessor(cfg, calib, source)
+    depth_prior = _as_depth_prior(depth_prior, depth_scale, pre, source)
+    operator, masker = _frontend(cfg)
     tracker = Tracker(pre.intrinsics, pre.working_size, operator, masker, depth_prior, cfg.tracker)
     bar = _progress(progress, len(source), "tracking")
     for frame in source:
@@ -124,7 +138,8 @@ def _progress(enabled: bool, total: int, desc: str):
 def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,
              config: PoseConfig | Mapping | None = None, overwrite: bool = False,
              depth_prior: str | Path | DepthPrior | None = None,
-             depth_scale: float | None = None, progress: bool = True) -> Path:
+             depth_scale: float | None = None, progress: bool = True,
+             command: list[str] | None = None) -> Path:
     """Estimate poses and motion masks for a video and write the pose-stage folder.
 
     Args:
@@ -137,20 +152,22 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
         config: a :class:`PoseConfig`, or a mapping of its fields (nested mappings for
             ``tracker``, ``dis``, ``mask``), e.g. from ``wp-eval --config``.
         depth_prior: folder of per-frame depth maps (or a DepthPrior).
+        command: the command line that asked for this run, for run.json.
     Returns:
         The output folder.
     """
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise OutputExistsError(f"output folder {out_dir} exists; choose another path or "
-                                "pass overwrite (--overwrite)")
     cfg = config_from_mapping(PoseConfig, config)
     source = _as_source(frames, timestamps)
+    output = OutputFolder(out_dir, overwrite=overwrite, marker="run.json",
+                          inputs=[source.path, *([depth_prior] if isinstance(depth_prior, (str, Path)) else [])])
+    output.check()  # before the long work, not after it
     calib = intrinsics if isinstance(intrinsics, Calibration) else Calibration(
         np.asarray(intrinsics, dtype=np.float64).reshape(-1),
         None if distortion is None else np.asarray(distortion, dtype=np.float64))
     t = time.perf_counter()
-    result, pre = estimate_poses(source, calib, cfg, depth_prior, depth_scale, progress)
+    source.check_min_frames(2)
+    prior = _as_depth_prior(depth_prior, depth_scale, working_preprocessor(cfg, calib, source), source)
+    result, pre = estimate_poses(source, calib, cfg, prior, progress=progress)
     elapsed = time.perf_counter() - t
 
     def dynamic_masks():
@@ -158,11 +175,14 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
             yield int(f), pre.to_input_resolution(result.static_prob[k].astype(np.float32)) < 0.5
 
     run_info = {
+        "command_line": None if command is None else shlex.join(command),
         "input": source.describe(),
+        "depth_prior": _describe_prior(prior),
         "config": asdict(cfg),
         "preprocessing": pre.describe(),
         "versions": {"wildpose": __version__, "torch": torch.__version__,
-                     "numpy": np.__version__, "python": platform.python_version()},
+                     "numpy": np.__version__, "opencv": cv2.__version__,
+                     "python": platform.python_version()},
         "timings_s": {"total": elapsed, **result.timings},
         "counts": {"frames": int(len(result.c2w)), "keyframes": int(len(result.keyframe_positions)),
                    "edges": int(len(result.edge_ii)), **result.counts},
@@ -175,6 +195,13 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
         input_size=pre.input_size, keyframe_disps=result.keyframe_disps,
         static_prob=result.static_prob, edge_ii=result.edge_ii, edge_jj=result.edge_jj,
         edge_masks=result.edge_masks, dynamic_masks_input_res=dynamic_masks(), run_info=run_info)
-    with OutputFolder(out_dir, overwrite=overwrite) as tmp:
+    with output as tmp:
         write_pose_outputs(tmp, pose)
-    return out_dir
+    return output.path
+
+
+def _describe_prior(prior) -> dict | None:
+    if prior is None:
+        return None
+    describe = getattr(prior, "describe", None)
+    return describe() if describe is not None else {"kind": type(prior).__name__}

@@ -7,47 +7,60 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
+import re
 import sys
 import time
 from pathlib import Path
 
+from .. import __version__
 from ..errors import WildPoseError
 from ..io import open_source, parse_intrinsics
 from ..pipeline import PoseConfig, run_pose
 from ..runtime import tune_allocator
+from .common import HelpFormatter, non_negative_int, positive_float, positive_int, run_command
 
 
-def add_input_arguments(ap: argparse.ArgumentParser) -> None:
+def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True) -> None:
     """Arguments shared by wp-pose and wp-depth: the input and its calibration."""
-    ap.add_argument("input", nargs="?", help="video file, image folder or TUM-layout folder")
+    ap.add_argument("input", nargs=None if input_required else "?",
+                    help="video file (mp4/mov/avi/mkv), image folder or TUM-layout folder")
     ap.add_argument("--intrinsics", nargs="+", metavar="V",
-                    help="fx fy cx cy in input pixels, or a calibration file (txt/json/yaml, "
-                         "optional distortion coefficients)")
-    ap.add_argument("--stride", type=int, default=1, help="use every N-th frame")
-    ap.add_argument("--start", type=int, default=0, help="first frame index")
-    ap.add_argument("--end", type=int, default=None, help="stop before this frame index")
-    ap.add_argument("--max-frames", type=int, default=None)
+                    help="fx fy cx cy in input pixels (spaces or commas), or a calibration file "
+                         "(txt/json/yaml, optional distortion coefficients: frames are then "
+                         "undistorted)")
+    ap.add_argument("--stride", type=positive_int, default=1, help="use every N-th frame")
+    ap.add_argument("--start", type=non_negative_int, default=0, help="first frame index")
+    ap.add_argument("--end", type=positive_int, default=None, help="stop before this frame index")
+    ap.add_argument("--max-frames", type=positive_int, default=None,
+                    help="use at most this many frames (after --start and --stride)")
     ap.add_argument("--depth-prior", metavar="DIR",
-                    help="folder of per-frame metric depth maps (npy/npz/16-bit png)")
-    ap.add_argument("--depth-scale", type=float, default=None,
-                    help="units per metre of 16-bit depth PNGs (default 1000; 5000 for TUM)")
-    ap.add_argument("--frontend", choices=["classical", "learned"], default="classical")
+                    help="metric depth per frame: a folder of npy/npz/16-bit png maps at the "
+                         "input resolution, named like the input images or by frame index, or a "
+                         "TUM RGB-D folder (depth.txt, matched by timestamp: RGB-D mode)")
+    ap.add_argument("--depth-scale", type=positive_float, default=None,
+                    help="stored value / scale = metres for every depth file (default: 1 for "
+                         "npy/npz, 1000 for png, 5000 for TUM's png)")
+    ap.add_argument("--frontend", choices=["classical", "learned"], default="classical",
+                    help="classical: weight-free (DIS flow, geometric motion masks); learned: "
+                         "the paper's networks (--weights, --backbone)")
     ap.add_argument("--weights", help="wildpose_v0.pth (learned frontend)")
     ap.add_argument("--backbone", help="MASt3R checkpoint (learned frontend)")
     ap.add_argument("--device", default="cpu",
-                    help="torch device (cpu, cuda, cuda:1, ...) of the learned frontend and, in "
-                         "wp-depth, of the depth optimiser (the classical frontend runs on the CPU)")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="CPU threads for torch (0: torch's default)")
+                    help="torch device (cpu, cuda, cuda:1, ...) of the learned frontend and of "
+                         "wp-depth's depth optimiser; the classical frontend runs on the CPU")
+    ap.add_argument("--threads", type=non_negative_int, default=1,
+                    help="CPU threads for torch (0: as many as torch picks)")
     ap.add_argument("--no-masks", action="store_true", help="do not weight BA by motion masks")
-    ap.add_argument("--no-loop-closure", action="store_true")
-    ap.add_argument("--frontend-thresh", type=float, default=None, metavar="D",
+    ap.add_argument("--no-loop-closure", action="store_true",
+                    help="no loop-closure edges between revisited places")
+    ap.add_argument("--frontend-thresh", type=positive_float, default=None, metavar="D",
                     help="frame distance (1/8-res px) up to which a new keyframe gets edges to "
                          "older ones (default 32; 24 measured better on forward-moving "
                          "driving video, worse on handheld; BENCHMARKS.md)")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace an existing output folder of an earlier run")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
 
 
 def pose_config(args) -> PoseConfig:
@@ -56,8 +69,6 @@ def pose_config(args) -> PoseConfig:
     cfg.tracker.use_masks = not args.no_masks
     cfg.tracker.loop_closure = not args.no_loop_closure
     if args.frontend_thresh is not None:
-        if not args.frontend_thresh > 0:
-            raise WildPoseError(f"--frontend-thresh must be positive, got {args.frontend_thresh}")
         cfg.tracker.frontend_thresh = args.frontend_thresh
     return cfg
 
@@ -66,9 +77,10 @@ def calibration(args):
     vals = args.intrinsics
     if not vals:
         raise WildPoseError("--intrinsics is required: fx fy cx cy, or a calibration file")
-    if len(vals) == 1 and not _is_number(vals[0]):
+    numbers = [v for text in vals for v in re.split(r"[,\s]+", text.strip()) if v]
+    if len(vals) == 1 and not all(_is_number(v) for v in numbers):
         return parse_intrinsics(file=vals[0])
-    return parse_intrinsics(values=vals)
+    return parse_intrinsics(values=numbers)
 
 
 def _is_number(s: str) -> bool:
@@ -85,32 +97,33 @@ def open_input(args):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="wp-pose", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="wp-pose", description=__doc__, formatter_class=HelpFormatter)
     add_input_arguments(ap)
-    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--out", required=True, help="output folder (written atomically)")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="wp-pose: %(message)s")
     tune_allocator()
-    if not args.input:
-        ap.error("an input video or folder is required")
-    try:
+
+    def body() -> int:
         t = time.perf_counter()
         out = run_pose(open_input(args), calibration(args), args.out, config=pose_config(args),
                        overwrite=args.overwrite, depth_prior=args.depth_prior,
-                       depth_scale=args.depth_scale, progress=not args.quiet)
+                       depth_scale=args.depth_scale, progress=not args.quiet,
+                       command=["wp-pose", *(sys.argv[1:] if argv is None else argv)])
         print_summary("wp-pose", out, time.perf_counter() - t)
-    except (WildPoseError, OSError) as e:
-        print(f"wp-pose: error: {e}", file=sys.stderr)
-        return 2
-    return 0
+        return 0
+
+    return run_command("wp-pose", body)
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def print_summary(prog: str, out: Path, elapsed: float) -> None:
     info = json.loads((Path(out) / "run.json").read_text())
     c = info["counts"]
-    print(f"{prog}: {c['frames']} frames, {c['keyframes']} keyframes, "
-          f"{c.get('loop_closures', 0)} loop closures, {elapsed:.1f} s "
+    print(f"{prog}: {_count(c['frames'], 'frame')}, {_count(c['keyframes'], 'keyframe')}, "
+          f"{_count(c.get('loop_closures', 0), 'loop closure')}, {elapsed:.1f} s "
           f"({c['frames'] / max(elapsed, 1e-9):.1f} frames/s) -> {out}", file=sys.stderr)
 
 

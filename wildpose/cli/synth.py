@@ -14,7 +14,7 @@ import sys
 
 import torch
 
-from wildpose.errors import WildPoseError
+from wildpose.cli.common import positive_int, run_command
 from wildpose.synth.composite import composite, load_posed_rgbd
 from wildpose.synth.config import LAYOUTS, PhotometricConfig, SceneConfig
 from wildpose.synth.motion import CAMERA_MOTIONS
@@ -30,10 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.add_argument("--motion", choices=CAMERA_MOTIONS, default=d.motion, help="camera motion")
     p.add_argument("--layout", choices=LAYOUTS, default=d.layout)
-    p.add_argument("--frames", type=int, default=d.frames)
+    p.add_argument("--frames", type=positive_int, default=d.frames)
     p.add_argument("--fps", type=float, default=d.fps)
-    p.add_argument("--height", type=int, default=d.height)
-    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--height", type=positive_int, default=d.height)
+    p.add_argument("--width", type=positive_int, default=d.width)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--speed", type=float, default=d.speed_px,
                    help="mean static image motion per frame, pixels at 512 px width")
@@ -53,9 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="insert the objects into this real static RGB-D sequence "
                         "(rgb/, depth/ in mm, poses.txt, K.txt) instead of a synthetic room")
     p.add_argument("--start", type=int, default=0, help="composite: first frame")
-    p.add_argument("--stride", type=int, default=1, help="composite: frame stride")
+    p.add_argument("--stride", type=positive_int, default=1, help="composite: frame stride")
     p.add_argument("--no-video", action="store_true", help="do not write rgb.mp4")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     return p
 
 
@@ -63,15 +63,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    static = args.static if args.static is not None else (0 if args.composite else SceneConfig().static_objects)
-    cfg = SceneConfig(height=args.height, width=args.width, frames=args.frames, fps=args.fps,
-                      seed=args.seed, layout=args.layout, motion=args.motion,
-                      speed_px=args.speed, dynamic=args.dynamic, transient=args.transient,
-                      pushed=args.pushed, static_objects=static, coverage=args.coverage,
-                      photometric=PhotometricConfig(exposure=args.exposure, noise=args.noise,
-                                                    motion_blur=args.blur,
-                                                    jpeg_quality=args.jpeg))
-    try:
+
+    def body() -> int:
+        static = args.static if args.static is not None else (0 if args.composite else SceneConfig().static_objects)
+        cfg = SceneConfig(height=args.height, width=args.width, frames=args.frames, fps=args.fps,
+                          seed=args.seed, layout=args.layout, motion=args.motion,
+                          speed_px=args.speed, dynamic=args.dynamic, transient=args.transient,
+                          pushed=args.pushed, static_objects=static, coverage=args.coverage,
+                          photometric=PhotometricConfig(exposure=args.exposure, noise=args.noise,
+                                                        motion_blur=args.blur,
+                                                        jpeg_quality=args.jpeg))
         if args.composite:
             rgb, depth, c2w, intr = load_posed_rgbd(args.composite, args.start, args.frames,
                                                     args.stride)
@@ -80,11 +81,10 @@ def main(argv: list[str] | None = None) -> int:
             seq = generate(cfg)
         out = write_tum(seq, args.out, overwrite=args.overwrite, video=not args.no_video,
                         config=cfg)
-    except WildPoseError as err:
-        print(f"wp-synth: error: {err}", file=sys.stderr)
-        return 2
-    print(json.dumps({"out": str(out), "frames": len(seq), **seq.info}))
-    return 0
+        print(json.dumps({"out": str(out), "frames": len(seq), **seq.info}))
+        return 0
+
+    return run_command("wp-synth", body)
 
 
 if __name__ == "__main__":

@@ -16,8 +16,8 @@ from typing import Iterator
 
 __all__ = ["atomic_path", "atomic_open", "atomic_write_bytes", "atomic_write_text"]
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+UMASK = os.umask(0)
+os.umask(UMASK)
 
 
 @contextlib.contextmanager
@@ -37,7 +37,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp
         if not tmp.is_file() or tmp.stat().st_size == 0:
             raise OSError(errno.EIO, f"writing {path} produced no data")
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the usual permissions
+        os.chmod(tmp, 0o666 & ~UMASK)  # mkstemp creates 0600; give the usual permissions
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)

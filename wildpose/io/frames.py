@@ -19,6 +19,7 @@ Timestamps (seconds, float):
 
 from __future__ import annotations
 
+import os
 import re
 import sys
 from abc import ABC, abstractmethod
@@ -142,7 +143,7 @@ class FrameSource(ABC):
 
     def describe(self) -> dict[str, Any]:
         """A JSON-ready description (for run.json)."""
-        return {"path": None if self.path is None else str(self.path), "kind": self.kind,
+        return {"path": None if self.path is None else os.path.abspath(self.path), "kind": self.kind,
                 "input_size": list(self.input_size), "num_frames": len(self),
                 "selection": self.selection.describe()}
 

@@ -11,10 +11,11 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .atomic import atomic_open
+from .atomic import UMASK, atomic_open
 from ..errors import InputError, MissingInputError, OutputExistsError
 from .intrinsics import Calibration, resize_intrinsics
 from .preprocess import Preprocessor
@@ -39,28 +40,51 @@ class OutputFolder:
     """Context manager that builds an output folder atomically.
 
     ``with OutputFolder(path) as tmp:`` yields a fresh temporary folder beside ``path``
-    (``.{name}.partial-*``) to write into. On success it is renamed to ``path``; on an
-    exception it is deleted and any previous ``path`` is left untouched.
+    (``.{name}.partial-{pid}-*``) to write into. On success it is renamed to ``path``; on an
+    exception it is deleted and any previous ``path`` is left untouched. Temporary folders
+    that a killed run left behind (their process is gone) are removed on the next entry.
 
     An existing ``path`` raises OutputExistsError on entry unless ``overwrite``; with
-    ``overwrite`` the old folder is replaced only once the new one is complete.
+    ``overwrite`` the old folder is replaced only once the new one is complete, and only if
+    it is empty or holds ``marker`` (the file every output of its kind has), so that a
+    mistyped ``--out`` cannot wipe an unrelated folder. A ``path`` that is, or holds, one
+    of ``inputs`` is always refused.
     """
 
-    def __init__(self, path: str | Path, overwrite: bool = False):
+    def __init__(self, path: str | Path, overwrite: bool = False, *, marker: str | None = None,
+                 inputs: Iterable[str | Path] = ()):
         self.path = Path(path)
         self.overwrite = overwrite
+        self.marker = marker
+        self.inputs = [Path(p) for p in inputs if p is not None]
         self._tmp: Path | None = None
 
+    def check(self) -> None:
+        """Raise OutputExistsError now if entering would: call it before long work."""
+        if not self.path.exists():
+            return
+        if not self.path.is_dir():
+            raise OutputExistsError(f"output {self.path} exists and is not a folder")
+        target = self.path.resolve()
+        for src in self.inputs:
+            if src.exists() and (src.resolve() == target or target in src.resolve().parents):
+                raise OutputExistsError(f"output folder {self.path} holds the input {src}; "
+                                        "choose an output folder outside the input")
+        if not self.overwrite:
+            raise OutputExistsError(f"output folder {self.path} exists; choose another path "
+                                    "or replace it with --overwrite")
+        if self.marker and not (self.path / self.marker).exists() and any(self.path.iterdir()):
+            raise OutputExistsError(f"output folder {self.path} is not empty and holds no "
+                                    f"{self.marker}, so it is not an earlier output; it is "
+                                    "left alone: choose another path or remove it yourself")
+
     def __enter__(self) -> Path:
-        if self.path.exists():
-            if not self.path.is_dir():
-                raise OutputExistsError(f"output {self.path} exists and is not a folder")
-            if not self.overwrite:
-                raise OutputExistsError(f"output folder {self.path} exists; choose another "
-                                        "path or ask for overwrite")
+        self.check()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-",
+        self._remove_abandoned()
+        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-{os.getpid()}-",
                                           dir=self.path.parent))
+        os.chmod(self._tmp, 0o777 & ~UMASK)  # mkdtemp creates 0700; give the usual permissions
         return self._tmp
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -72,7 +96,7 @@ class OutputFolder:
             os.rename(tmp, self.path)
             return False
         # Move the old folder aside first: renaming onto a non-empty folder is not possible.
-        old = self.path.with_name(f".{self.path.name}.old-{uuid.uuid4().hex[:8]}")
+        old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         os.rename(self.path, old)
         try:
             os.rename(tmp, self.path)
@@ -82,6 +106,24 @@ class OutputFolder:
             raise
         shutil.rmtree(old, ignore_errors=True)
         return False
+
+    def _remove_abandoned(self) -> None:
+        """Delete this path's temporary siblings whose process no longer runs (SIGKILL)."""
+        pattern = re.compile(rf"^\.{re.escape(self.path.name)}\.(partial|old)-(\d+)-\w+$")
+        for entry in self.path.parent.iterdir():
+            m = pattern.match(entry.name)
+            if m and entry.is_dir() and not _process_alive(int(m.group(2))):
+                shutil.rmtree(entry, ignore_errors=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def save_npz(path: str | Path, **arrays) -> None:
@@ -170,11 +212,12 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return data[:, 0], c2w
 
 
-def plot_trajectory(path: str | Path, c2w, keyframe_mask=None, gt_c2w=None) -> None:
+def plot_trajectory(path: str | Path, c2w, keyframe_mask=None, gt_c2w=None, unit: str = "m") -> None:
     """Saves a PNG with a top-down (x-z) and a side (x-y, y down) view of the camera path.
 
     c2w: [N, 4, 4] camera-to-world. keyframe_mask: [N] bool, keyframes drawn as dots.
     gt_c2w: [M, 4, 4] ground truth in the same world frame (already aligned), dashed.
+    unit: the axes' unit ("m" only where the scale is metric).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -182,7 +225,8 @@ def plot_trajectory(path: str | Path, c2w, keyframe_mask=None, gt_c2w=None) -> N
     pos = _check_poses(c2w, "plot_trajectory c2w")[:, :3, 3]
     fig = Figure(figsize=(11, 5), dpi=100)
     FigureCanvasAgg(fig)
-    views = (("top-down", 0, 2, "x (m)", "z (m, forward)"), ("side", 0, 1, "x (m)", "y (m, down)"))
+    views = (("top-down", 0, 2, f"x ({unit})", f"z ({unit}, forward)"),
+             ("side", 0, 1, f"x ({unit})", f"y ({unit}, down)"))
     gt = None if gt_c2w is None else _check_poses(gt_c2w, "plot_trajectory gt_c2w")[:, :3, 3]
     kf = None if keyframe_mask is None else _np(keyframe_mask).astype(bool).reshape(-1)
     if kf is not None and kf.shape != (len(pos),):
@@ -336,7 +380,9 @@ def write_pose_outputs(folder: str | Path, result: PoseResult) -> None:
         save_png(folder / "masks" / f"dynamic_{index:06d}.png", mask.astype(np.uint8) * 255)
     mask_kf = np.zeros(len(r.c2w), dtype=bool)
     mask_kf[kf] = True
-    plot_trajectory(folder / "trajectory.png", r.c2w, keyframe_mask=mask_kf)
+    metric = (r.run_info or {}).get("depth_prior") is not None  # monocular: no true scale
+    plot_trajectory(folder / "trajectory.png", r.c2w, keyframe_mask=mask_kf,
+                    unit="m" if metric else "arbitrary scale")
     save_json(folder / "run.json", r.run_info)
 
 

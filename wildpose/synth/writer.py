@@ -19,15 +19,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from wildpose.errors import OutputExistsError
-from wildpose.io.outputs import tum_lines
+from wildpose.io.outputs import OutputFolder, tum_lines
 from wildpose.synth.sequence import SynthSequence
 
 DEPTH_SCALE = 5000.0
@@ -90,13 +87,7 @@ def write_tum(seq: SynthSequence, out_dir: str | Path, overwrite: bool = False,
         The output folder.
     """
     out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise OutputExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
+    with OutputFolder(out, overwrite=overwrite, marker="info.json") as tmp:
         for sub in ("rgb", "depth", "masks", "object_ids"):
             (tmp / sub).mkdir(parents=True)
         names = [f"{t:.6f}.png" for t in seq.timestamps]
@@ -122,10 +113,4 @@ def write_tum(seq: SynthSequence, out_dir: str | Path, overwrite: bool = False,
                 "objects": [{"id": k + 1, "role": o.role, "kind": o.prim.kind,
                              "size": o.prim.size.tolist()} for k, o in enumerate(seq.scene.objects)]}
         (tmp / "info.json").write_text(json.dumps(info, indent=2) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out

@@ -1,0 +1,57 @@
+"""What every command shares: exit codes on interruption, and the output folder's clean-up."""
+
+import os
+import signal
+
+import pytest
+
+from wildpose.cli.common import positive_int, run_command
+from wildpose.errors import InputError
+from wildpose.io import OutputFolder
+
+
+@pytest.mark.parametrize("signum,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_while_writing_leaves_the_old_output(tmp_path, capsys, signum, code):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "run.json").write_text("old")
+
+    def body():
+        with OutputFolder(out, overwrite=True, marker="run.json") as tmp:
+            (tmp / "run.json").write_text("new")
+            os.kill(os.getpid(), signum)
+        return 0
+
+    assert run_command("wp-test", body) == code
+    assert (out / "run.json").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary left
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL or signum != signal.SIGTERM
+    assert "left as it was" in capsys.readouterr().err
+
+
+def test_errors_exit_with_2_and_one_line(capsys):
+    def body():
+        raise InputError("video x.mp4 is empty")
+
+    assert run_command("wp-test", body) == 2
+    assert capsys.readouterr().err == "wp-test: error: video x.mp4 is empty\n"
+
+
+def test_temporaries_of_killed_runs_are_removed_on_the_next_run(tmp_path):
+    dead = 2 ** 22 + 12345  # above Linux's default pid_max: no such process
+    abandoned = tmp_path / f".out.partial-{dead}-abc123"
+    running = tmp_path / f".out.partial-{os.getpid()}-def456"  # a live run's: kept
+    for d in (abandoned, running):
+        d.mkdir()
+    with OutputFolder(tmp_path / "out") as tmp:
+        (tmp / "run.json").write_text("{}")
+    assert not abandoned.exists() and running.exists() and (tmp_path / "out" / "run.json").exists()
+
+
+def test_argument_types_refuse_non_positive_numbers():
+    import argparse
+
+    assert positive_int("3") == 3
+    for bad in ("0", "-1", "x"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            positive_int(bad)
