@@ -85,10 +85,10 @@ def test_npz_png_json_round_trips(tmp_path):
 def test_atomic_file_write_keeps_old_content(tmp_path, monkeypatch):
     save_npz(tmp_path / "a.npz", x=np.arange(3))
 
-    def broken(f, **arrays):
-        f.write(b"partial")
+    def broken(fp, array, **kwargs):
+        fp.write(b"partial")
         raise RuntimeError("disk full")
-    monkeypatch.setattr(np, "savez", broken)
+    monkeypatch.setattr(np.lib.format, "write_array", broken)
     with pytest.raises(RuntimeError):
         save_npz(tmp_path / "a.npz", x=np.arange(5))
     monkeypatch.undo()
@@ -226,3 +226,44 @@ def test_configs_from_mappings_nest_and_name_unknown_keys():
         config_from_mapping(PoseConfig, {"tracker": {"windw": 3}})
     with pytest.raises(InputError, match="must be a mapping"):
         config_from_mapping(PoseConfig, [1, 2])
+
+
+def test_disk_maps(tmp_path):
+    from wildpose.io import DiskMaps
+
+    rng = np.random.default_rng(3)
+    data = rng.random((7, 6, 8)).astype(np.float32)
+    maps = DiskMaps(7, 6, 8, fill=1.0, dir=tmp_path)
+    assert maps.shape == (7, 6, 8) and len(maps) == 7 and np.shape(maps) == (7, 6, 8)
+    np.testing.assert_array_equal(maps[3], np.ones((6, 8), np.float32))
+    for k in range(7):
+        maps[k] = data[k]
+    np.testing.assert_array_equal(np.asarray(maps), data)
+    np.testing.assert_array_equal(np.stack(list(maps)), data)
+    order = np.array([6, 0, 5, 1, 4, 2, 3])
+    view = maps.reordered(order)
+    np.testing.assert_array_equal(np.asarray(view), data[order])
+    assert maps.reordered(np.arange(7)) is maps
+    with pytest.raises(ValueError):
+        maps.reordered([0, 0, 1, 2, 3, 4, 5])
+    with pytest.raises(IndexError):
+        maps[7]
+    # The npz member is byte for byte what np.savez writes for the same array.
+    save_npz(tmp_path / "a.npz", static_prob=view, frame_indices=np.arange(7))
+    np.savez(tmp_path / "b.npz", static_prob=data[order], frame_indices=np.arange(7))
+    import zipfile
+    with zipfile.ZipFile(tmp_path / "a.npz") as a, zipfile.ZipFile(tmp_path / "b.npz") as b:
+        assert a.namelist() == b.namelist()
+        assert all(a.read(n) == b.read(n) for n in a.namelist())
+    # A PoseResult keeps it on disk and writes the same folder as with the array.
+    result, _ = _result()
+    disk = DiskMaps(*result.static_prob.shape)
+    for k, m in enumerate(result.static_prob):
+        disk[k] = m
+    on_disk = PoseResult(**{**vars(result), "static_prob": disk,
+                            "dynamic_masks_input_res": result.dynamic_masks_input_res})
+    assert on_disk.static_prob is disk
+    with OutputFolder(tmp_path / "out") as tmp:
+        write_pose_outputs(tmp, on_disk)
+    with np.load(tmp_path / "out" / "static_prob.npz") as s:
+        np.testing.assert_array_equal(s["static_prob"], result.static_prob.astype(np.float32))

@@ -12,6 +12,7 @@ Typical use::
         write_pose_outputs(tmp, result)                   # result: PoseResult
 """
 
+from .diskmaps import DiskMaps
 from .depth_prior import FileDepthPrior, NoDepthPrior, read_depth_file
 from .frames import Frame, FrameSelection, FrameSource, frames_from_arrays, open_source, read_image
 from .intrinsics import Calibration, crop_intrinsics, parse_intrinsics, resize_intrinsics, validate
@@ -24,4 +25,4 @@ __all__ = ["Frame", "FrameSelection", "FrameSource", "open_source", "frames_from
            "crop_intrinsics", "Preprocessor", "Scale", "Crop", "FileDepthPrior", "NoDepthPrior",
            "read_depth_file", "OutputFolder", "PoseResult", "write_pose_outputs",
            "read_pose_outputs", "write_tum", "read_tum", "save_npz", "save_png", "save_json",
-           "plot_trajectory"]
+           "plot_trajectory", "DiskMaps"]

@@ -15,6 +15,7 @@ import re
 import shutil
 import tempfile
 import uuid
+import zipfile
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -25,6 +26,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .atomic import UMASK, atomic_open
+from .diskmaps import DiskMaps
 from ..errors import InputError, MissingInputError, OutputExistsError
 from .intrinsics import Calibration, resize_intrinsics
 from .preprocess import Preprocessor
@@ -127,9 +129,15 @@ def _process_alive(pid: int) -> bool:
 
 
 def save_npz(path: str | Path, **arrays) -> None:
-    """Writes arrays to an uncompressed ``.npz`` at ``path`` (exactly that name), atomically."""
-    with atomic_open(path) as f:
-        np.savez(f, **{k: _np(v) for k, v in arrays.items()})
+    """Writes arrays to an uncompressed ``.npz`` at ``path`` (exactly that name), atomically,
+    as ``np.savez`` does; a :class:`DiskMaps` is streamed a row at a time."""
+    with atomic_open(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+        for name, v in arrays.items():
+            with z.open(name + ".npy", "w", force_zip64=True) as member:
+                if isinstance(v, DiskMaps):
+                    v.write_npy(member)
+                else:
+                    np.lib.format.write_array(member, _np(v), allow_pickle=False)
 
 
 def save_png(path: str | Path, array) -> None:
@@ -265,7 +273,8 @@ class PoseResult:
     intrinsics: [4] at the working resolution. intrinsics_input: [4] at the input resolution.
     image_size: (H, W) working. input_size: (H_in, W_in) input.
     keyframe_disps: [K, h, w] disparity (1/m) of the keyframes.
-    static_prob: [N, h, w] in [0, 1], 1 = static.
+    static_prob: [N, h, w] in [0, 1], 1 = static (an array, or a :class:`DiskMaps`, kept
+        on disk and written a row at a time).
     edge_ii, edge_jj: [E] keyframe positions (0..K-1) of the final graph's edges.
     edge_masks: [E, h, w] in [0, 1], 1 = static.
     dynamic_masks_input_res: [N, H_in, W_in] bool, or an iterable of
@@ -293,7 +302,8 @@ class PoseResult:
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name not in ("dynamic_masks_input_res", "run_info"):
+            if f.name not in ("dynamic_masks_input_res", "run_info") and \
+                    not isinstance(v, DiskMaps):  # a DiskMaps stays on disk
                 setattr(self, f.name, _np(v))
         self.c2w = _check_poses(self.c2w, "PoseResult.c2w")
         n = len(self.c2w)
@@ -371,7 +381,10 @@ def write_pose_outputs(folder: str | Path, result: PoseResult) -> None:
     save_npz(folder / "keyframes.npz", disps=r.keyframe_disps.astype(np.float32),
              keyframe_indices=kf, c2w=r.c2w[kf],
              intrinsics=resize_intrinsics(r.intrinsics, 1.0 / LOWRES_FACTOR))
-    save_npz(folder / "static_prob.npz", static_prob=r.static_prob.astype(np.float32),
+    static = r.static_prob
+    if not isinstance(static, DiskMaps):
+        static = np.asarray(static, np.float32)  # no copy when float32 already
+    save_npz(folder / "static_prob.npz", static_prob=static,
              frame_indices=r.frame_indices)
     save_npz(folder / "edges.npz", ii=r.edge_ii, jj=r.edge_jj,
              masks=r.edge_masks.astype(np.float16))

@@ -21,6 +21,7 @@ from torch import Tensor
 from ..ba import bundle_adjust
 from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul, se3_to_matrix
 from ..geometry.projective import pixel_grid, projective_transform
+from ..io.diskmaps import DiskMaps
 
 BATCH = 32
 
@@ -84,12 +85,13 @@ def keeps_refinement(err_interpolated: Tensor, err_refined: Tensor, frame: Tenso
 
 
 def fill_trajectory(tracker, frames_again, static: bool):
-    """Returns (c2w [N, 4, 4], static_prob [N, h, w]) in the order of ``tracker.frames``."""
+    """Returns (c2w [N, 4, 4], static_prob [N, h, w]) in the order of ``tracker.frames``;
+    static_prob is a :class:`DiskMaps`, so that memory does not grow with N."""
     store, h, w = tracker.store, tracker.h, tracker.w
     n_all = len(tracker.frames)
     order = {f: k for k, (f, _) in enumerate(tracker.frames)}
     c2w = np.tile(np.eye(4), (n_all, 1, 1))
-    static_prob = np.ones((n_all, h, w), dtype=np.float32)
+    static_prob = DiskMaps(n_all, h, w, fill=1.0)
     if static or len(store) == 0:
         return c2w, static_prob
 

@@ -21,6 +21,7 @@ from ..ba import BAConfig, bundle_adjust
 from ..frontend.base import DepthPrior, MotionMasker, UpdateOperator
 from ..geometry.lie import se3_exp, se3_from_matrix, se3_inv, se3_log, se3_mul
 from ..geometry.projective import projective_transform
+from ..io.diskmaps import DiskMaps
 from .config import TrackerConfig
 from .edges import frame_distance, proximity_edges
 from .filler import fill_trajectory
@@ -42,7 +43,7 @@ class TrackResult:
     timestamps: np.ndarray  # [N]
     keyframe_positions: np.ndarray  # [K]
     keyframe_disps: np.ndarray  # [K, h, w]
-    static_prob: np.ndarray  # [N, h, w], 1 = static
+    static_prob: DiskMaps  # [N, h, w], 1 = static; on disk, read a row at a time
     edge_ii: np.ndarray  # [E] keyframe positions (0..K-1)
     edge_jj: np.ndarray
     edge_masks: np.ndarray  # [E, h, w]
@@ -554,7 +555,7 @@ class Tracker:
         return TrackResult(
             c2w=c2w_all[order], frame_indices=fidx[order], timestamps=ts[order],
             keyframe_positions=kf_pos, keyframe_disps=store.disps.numpy().copy(),
-            static_prob=static_all[order], edge_ii=ii.numpy(), edge_jj=jj.numpy(),
+            static_prob=static_all.reordered(order), edge_ii=ii.numpy(), edge_jj=jj.numpy(),
             edge_masks=masks.numpy().astype(np.float16), counts=dict(self.counts),
             timings=dict(self.timings))
 
