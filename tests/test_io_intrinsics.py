@@ -143,3 +143,44 @@ def test_resize_and_crop_follow_pixel_centre_convention():
     np.testing.assert_allclose(resize_intrinsics([[8, 8, 3.5, 7.5]], 0.125, 0.25),
                                [[1, 2, 0.0, 1.5]])
     np.testing.assert_allclose(crop_intrinsics(INTR, 10, 4), [500, 501, 316, 230])
+
+
+ROS_CAMERA_INFO = """image_width: 540
+image_height: 360
+camera_name: narrow_stereo
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [495.57, 0.0, 269.5, 0.0, 495.48, 169.19, 0.0, 0.0, 1.0]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.1, 0.01, 0.0, 0.0, 0.0]
+"""
+
+
+@pytest.mark.parametrize("layout", ["ros", "opencv"])
+def test_camera_matrix_files(tmp_path, layout):
+    import cv2
+
+    K = np.array([[495.57, 0, 269.5], [0, 495.48, 169.19], [0, 0, 1]])
+    dist = np.array([-0.1, 0.01, 0.0, 0.0, 0.0])
+    path = tmp_path / "calib.yaml"
+    if layout == "ros":
+        path.write_text(ROS_CAMERA_INFO)
+    else:  # what cv2.FileStorage writes (%YAML, !!opencv-matrix)
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        fs.write("image_width", 540)
+        fs.write("image_height", 360)
+        fs.write("camera_matrix", K)
+        fs.write("distortion_coefficients", dist[None])
+        fs.write("avg_reprojection_error", 0.3)
+        fs.release()
+    calib = parse_intrinsics(file=path)
+    np.testing.assert_allclose(calib.intrinsics, [495.57, 495.48, 269.5, 169.19])
+    np.testing.assert_allclose(calib.distortion, dist)
+    assert calib.size == (360, 540)
+    path.write_text(ROS_CAMERA_INFO.replace("0.0, 0.0, 1.0]", "0.0]"))
+    with pytest.raises(InputError, match="7 values"):
+        parse_intrinsics(file=path)

@@ -15,7 +15,12 @@ Accepted inputs of :func:`parse_intrinsics`:
   ``#`` starts a comment;
 - a ``.json`` / ``.yaml`` / ``.yml`` file with keys ``fx, fy, cx, cy``, optional
   ``distortion`` (or ``dist_coeffs``) and optional ``width`` and ``height`` of the image the
-  calibration belongs to.
+  calibration belongs to;
+- the same files holding a 3x3 camera matrix instead (``camera_matrix``, ``K`` or
+  ``cameraMatrix``; optional ``distortion_coefficients``, ``D`` or ``distCoeffs``;
+  ``image_width`` / ``image_height``): ROS ``camera_info`` YAML (matrices as ``{rows, cols,
+  data}``) and OpenCV ``FileStorage`` YAML (``%YAML:1.0``, ``!!opencv-matrix``), as written
+  by ``camera_calibration`` and ``cv2.calibrateCamera`` tutorials.
 """
 
 from __future__ import annotations
@@ -190,17 +195,21 @@ def _from_text(path: Path) -> Calibration:
                          f"intrinsics file {path}")
 
 
+_MATRIX_KEYS = ("camera_matrix", "K", "cameraMatrix")
+_MATRIX_DISTORTION_KEYS = ("distortion_coefficients", "D", "distCoeffs", "dist_coeffs", "distortion")
+
+
 def _from_mapping(path: Path) -> Calibration:
-    try:
-        text = path.read_text()
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise InputError(f"intrinsics file {path}: cannot parse ({exc})") from None
+    data = _read_mapping(path)
     if not isinstance(data, dict):
-        raise InputError(f"intrinsics file {path}: expected a mapping with keys fx, fy, cx, cy")
+        raise InputError(f"intrinsics file {path}: expected a mapping with keys fx, fy, cx, cy "
+                         "or a camera matrix")
+    if not any(k in data for k in ("fx", "fy", "cx", "cy")) and any(k in data for k in _MATRIX_KEYS):
+        data = _from_camera_matrix(data, path)
     missing = [k for k in ("fx", "fy", "cx", "cy") if k not in data]
     if missing:
-        raise InputError(f"intrinsics file {path}: missing key(s) {', '.join(missing)}")
+        raise InputError(f"intrinsics file {path}: missing key(s) {', '.join(missing)} "
+                         f"(or a 3x3 camera matrix under {' / '.join(_MATRIX_KEYS)})")
     if "distortion" in data and "dist_coeffs" in data:
         raise InputError(f"intrinsics file {path}: give either 'distortion' or 'dist_coeffs', "
                          "not both")
@@ -217,3 +226,69 @@ def _from_mapping(path: Path) -> Calibration:
         return Calibration(intr, dist, size)
     except InputError as exc:
         raise InputError(f"intrinsics file {path}: {exc}") from None
+
+
+def _read_mapping(path: Path):
+    text = path.read_text()
+    if text.lstrip().startswith("%YAML") or "!!opencv-matrix" in text:
+        return _read_file_storage(path)
+    try:
+        return json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as exc:
+        raise InputError(f"intrinsics file {path}: cannot parse ({exc})") from None
+
+
+def _read_file_storage(path: Path) -> dict:
+    """An OpenCV FileStorage file's top-level matrices and numbers as a mapping."""
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error as exc:
+        raise InputError(f"intrinsics file {path}: not a readable OpenCV YAML ({exc})") from None
+    try:
+        root, out = fs.root(), {}
+        for key in root.keys():
+            node = root.getNode(key)
+            if node.isMap() or node.type() == cv2.FILE_NODE_NONE:
+                value = node.mat()
+                if value is not None:
+                    out[key] = value
+            elif node.isReal() or node.isInt():
+                out[key] = node.real()
+            elif node.isSeq():
+                out[key] = [node.at(i).real() for i in range(node.size())]
+        return out
+    finally:
+        fs.release()
+
+
+def _from_camera_matrix(data: dict, path: Path) -> dict:
+    """fx, fy, cx, cy (+ distortion, width, height) from a ROS / OpenCV camera-matrix layout."""
+    def numbers(value) -> np.ndarray:
+        if isinstance(value, dict):  # ROS: {rows, cols, data}
+            value = value.get("data")
+        try:
+            return np.asarray(value, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise InputError(f"intrinsics file {path}: the camera matrix is not numbers") from None
+
+    K = numbers(next(data[k] for k in _MATRIX_KEYS if k in data))
+    if K.size != 9:
+        raise InputError(f"intrinsics file {path}: the camera matrix has {K.size} values, "
+                         "a 3x3 matrix has 9")
+    K = K.reshape(3, 3)
+    out = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+    dist_key = next((k for k in _MATRIX_DISTORTION_KEYS if k in data), None)
+    if dist_key is not None:
+        dist = numbers(data[dist_key])
+        if dist.size and np.any(dist != 0):
+            out["distortion"] = dist
+    if "image_width" in data or "image_height" in data:
+        out["width"], out["height"] = data.get("image_width"), data.get("image_height")
+    elif "width" in data or "height" in data:
+        out["width"], out["height"] = data.get("width"), data.get("height")
+    for k in ("width", "height"):
+        if k in out and out[k] is None:
+            del out[k]
+    return out
