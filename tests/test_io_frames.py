@@ -86,6 +86,23 @@ def _write_images(folder, names, size=(30, 40)):
     return out
 
 
+def test_a_truncated_video_is_read_to_its_end_with_one_warning(tmp_path, caplog):
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (320, 240))
+    noise = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    for i in range(30):  # noisy frames: JPEGs much larger than the header
+        writer.write(np.roll(noise, 4 * i, axis=1))
+    writer.release()
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])  # the header says 30 frames, half are there
+    src = open_source(path)
+    with caplog.at_level("WARNING"):
+        n = [sum(1 for _ in src) for _ in range(2)]
+    assert 5 <= n[0] < 30 and n[0] == n[1]
+    warnings = [r.getMessage() for r in caplog.records if "decoding stopped" in r.getMessage()]
+    assert len(warnings) == 1 and f"frame {n[0]} of the 30" in warnings[0]
+
+
 def test_image_folder_natural_order_and_selection(tmp_path):
     names = [f"frame{i}.png" for i in (10, 2, 1, 33, 3, 21, 4)]
     images = _write_images(tmp_path / "imgs", names)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -38,6 +39,9 @@ def run_command(prog: str, body: Callable[[], int],
     from tqdm.contrib.logging import logging_redirect_tqdm
 
     logging.basicConfig(level=logging.WARNING, format=f"{prog}: %(message)s")
+    # FFmpeg's own decoder chatter ("moov atom not found"): the readers say what is wrong
+    # with a video in their own errors and warnings. Set the variable to see it anyway.
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         with logging_redirect_tqdm():

@@ -19,6 +19,7 @@ Timestamps (seconds, float):
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import sys
@@ -33,6 +34,8 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, MissingInputError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Frame", "FrameSelection", "FrameSource", "open_source", "frames_from_arrays",
            "read_image", "read_tum_listing", "VIDEO_EXTENSIONS", "IMAGE_EXTENSIONS"]
@@ -309,6 +312,7 @@ class _VideoSource(FrameSource):
 
     def __init__(self, path: Path, selection: FrameSelection):
         self.path, self.selection = path, selection
+        self._warned_short = False
         cap = self._open()
         try:
             count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -337,6 +341,14 @@ class _VideoSource(FrameSource):
     def __len__(self) -> int:
         return len(self.selection.indices(self._num_input))
 
+    def _ended_at(self, index: int) -> None:
+        """The stream ended at ``index``: say so once if the container promised more."""
+        if index < self._num_input and not self._warned_short:
+            self._warned_short = True
+            log.warning("video %s: decoding stopped at frame %d of the %d its container lists "
+                        "(truncated or damaged file); the frames before it are used",
+                        self.path, index, self._num_input)
+
     def _open(self) -> cv2.VideoCapture:
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
@@ -353,11 +365,11 @@ class _VideoSource(FrameSource):
             for target in wanted:
                 while index < target:  # skip frames without converting them
                     if not cap.grab():
-                        return
+                        return self._ended_at(index)
                     index += 1
                 ok, bgr = cap.read()
                 if not ok:
-                    return
+                    return self._ended_at(index)
                 if bgr.shape[:2] != self.input_size:
                     raise InputError(f"video {self.path}: frame {index} is "
                                      f"{bgr.shape[0]}x{bgr.shape[1]}, the first is "
