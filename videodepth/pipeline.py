@@ -24,7 +24,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 import tempfile
 import time
 import uuid
@@ -40,6 +39,7 @@ from wildpose.io.config import config_from_mapping
 from wildpose.io.frames import FrameSource
 from wildpose.io.atomic import atomic_path, atomic_write_text
 from wildpose.pipeline import PoseConfig, run_pose
+from wildpose.runtime import progress_bar
 
 from .cvd import CVDConfig, _windows, align_prior_scale, optimize_depth, scale_intrinsics
 from .export import (openexr, write_colmap_text, write_depth_exr, write_depth_npz,
@@ -263,12 +263,6 @@ def _move_into(tmp: Path, folder: Path) -> None:
             os.replace(entry, dst)
 
 
-def _bar(enabled: bool, total: int, desc: str):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, disable=not enabled, file=sys.stderr, dynamic_ncols=True)
-
-
 def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | None = None,
               depth_scale: float | None = None, config: DepthStageConfig | None = None,
               overwrite: bool = False, progress: bool = True) -> dict:
@@ -324,7 +318,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     t_read = time.perf_counter() - t0
 
     total = cfg.cvd.stage1_iters + cfg.cvd.stage2_iters
-    with _bar(progress, total * len(_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
+    with progress_bar(progress, total * len(_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
               "consistent depth") as bar:
         rgb_d, K_d = depth_stage_frames(rgb, pose.intrinsics, pre)
         res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cfg.cvd,
@@ -340,7 +334,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     tmp = Path(tempfile.mkdtemp(prefix=".depth-partial-", dir=folder))
     summary: dict = {}
     try:
-        with _bar(progress, 4, "fusion and export") as bar:
+        with progress_bar(progress, 4, "fusion and export") as bar:
             write_depth_npz(tmp / "depth.npz", depth, unc, frame_indices, Kd,
                             res.init_depth if cfg.save_init else None)
             over = sum(write_depth_png(tmp / "depth" / f"{nm}.png", d) for nm, d in zip(names, depth))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import platform
 import shlex
-import sys
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
@@ -22,7 +21,7 @@ from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, Residual
 from .io import (Calibration, FileDepthPrior, FrameSource, OutputFolder, PoseResult, Preprocessor,
                  frames_from_arrays, open_source, write_pose_outputs)
 from .io.config import config_from_mapping
-from .runtime import check_device
+from .runtime import check_device, progress_bar
 from .tracker.config import TrackerConfig
 from .tracker.tracker import Tracker, TrackResult
 
@@ -108,14 +107,14 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
     depth_prior = _as_depth_prior(depth_prior, depth_scale, pre, source)
     operator, masker = _frontend(cfg)
     tracker = Tracker(pre.intrinsics, pre.working_size, operator, masker, depth_prior, cfg.tracker)
-    bar = _progress(progress, len(source), "tracking")
+    bar = progress_bar(progress, len(source), "tracking", unit="frame")
     for frame in source:
         with torch.no_grad():  # inference: the learned networks need no autograd graph
             tracker.track(frame.index, frame.timestamp, pre(frame.rgb))
         bar.update(1)
         bar.set_postfix(keyframes=len(tracker.store), refresh=False)
     bar.close()
-    bar = _progress(progress, len(source), "filling")
+    bar = progress_bar(progress, len(source), "filling", unit="frame")
 
     def again():
         for frame in source:
@@ -126,13 +125,6 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
         result = tracker.finish(again())
     bar.close()
     return result, pre
-
-
-def _progress(enabled: bool, total: int, desc: str):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr,
-                dynamic_ncols=True)
 
 
 def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import platform
+import sys
 
 from .errors import InputError
 
@@ -52,3 +53,11 @@ def check_device(name: str) -> str:
     elif device.type not in ("cpu", "cuda", "mps"):
         raise InputError(f"device {name!r}: only cpu, cuda and mps are supported")
     return name
+
+
+def progress_bar(enabled: bool, total: int, desc: str, unit: str = "it"):
+    """The toolkit's progress bar: tqdm on stderr, off when ``enabled`` is False."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=not enabled, file=sys.stderr,
+                dynamic_ncols=True)

@@ -18,7 +18,6 @@ import numpy as np
 from eval.datasets import tum
 from eval.datasets.base import Sequence, load_tum_layout
 from eval.io import nearest_rotation
-from wildpose.errors import MissingInputError
 
 INTRINSICS = (542.822841, 542.576870, 315.593520, 237.756098)
 DISTORTION = (0.039903, -0.099343, -0.00073, -0.000144, 0.0)
@@ -56,8 +55,4 @@ def load(root: Path, sequence: str, *, max_gap: float = MAX_GAP) -> Sequence:
 
 
 def list_sequences(root: Path) -> list[str]:
-    root = Path(root)
-    if not root.is_dir():
-        raise MissingInputError(f"dataset root not found: {root}")
-    return sorted(p.name for p in root.iterdir() if p.name.startswith("rgbd_bonn_")
-                  and (p / "rgb.txt").is_file() and (p / "groundtruth.txt").is_file())
+    return tum.list_sequences(root, prefix="rgbd_bonn_")

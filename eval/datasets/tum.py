@@ -76,9 +76,9 @@ def load(root: Path, sequence: str, *, max_gap: float = MAX_GAP) -> Sequence:
                            depth_scale=DEPTH_SCALE, max_gap=max_gap)
 
 
-def list_sequences(root: Path) -> list[str]:
+def list_sequences(root: Path, prefix: str = "rgbd_dataset_freiburg") -> list[str]:
+    """The TUM-layout sequence folders under ``root`` whose names start with ``prefix``."""
     root = Path(root)
     if not root.is_dir():
         raise MissingInputError(f"dataset root not found: {root}")
-    return sorted(p.name for p in root.iterdir() if p.name.startswith("rgbd_dataset_freiburg")
-                  and _is_tum_folder(p))
+    return sorted(p.name for p in root.iterdir() if p.name.startswith(prefix) and _is_tum_folder(p))

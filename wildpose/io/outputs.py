@@ -186,7 +186,7 @@ def tum_lines(timestamps, c2w) -> list[str]:
     [N, 4, 4] camera-to-world poses, at full float64 precision."""
     c2w = np.asarray(c2w, dtype=np.float64)
     q = Rotation.from_matrix(c2w[:, :3, :3]).as_quat(canonical=True)
-    rows = np.concatenate([c2w[:, :3, 3], q], axis=1)
+    rows = np.concatenate([c2w[:, :3, 3], q], axis=1) + 0.0  # + 0.0: no "-0" in the file
     return [f"{ti:.9f} " + " ".join(f"{x:.17g}" for x in row) for ti, row in zip(timestamps, rows)]
 
 
