@@ -128,6 +128,16 @@ def test_image_folder_numeric_stems_are_timestamps(tmp_path):
     np.testing.assert_array_equal(src.input_timestamps, [0.5, 1.25, 2.0, 10.0])
 
 
+def test_image_folder_frame_rate_sets_the_timestamps(tmp_path, video):
+    _write_images(tmp_path, ["00003.png", "00004.png", "00005.png", "00006.png"])
+    src = open_source(tmp_path, fps=10.0, start=1)
+    assert [f.timestamp for f in src] == pytest.approx([0.1, 0.2, 0.3])
+    with pytest.raises(InputError, match="own timestamps"):
+        open_source(video[0], fps=10.0)
+    with pytest.raises(InputError, match="positive"):
+        open_source(tmp_path, fps=0.0)
+
+
 def test_image_folder_reads_lazily(tmp_path):
     _write_images(tmp_path, ["a.png", "b.png", "c.png"])
     src = open_source(tmp_path)

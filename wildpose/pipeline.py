@@ -123,6 +123,7 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
 
     with torch.no_grad():
         result = tracker.finish(again())
+    bar.update(max(0, bar.total - bar.n))  # a static camera's filler reads no frame again
     bar.close()
     return result, pre
 

@@ -33,6 +33,9 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
     ap.add_argument("--end", type=positive_int, default=None, help="stop before this frame index")
     ap.add_argument("--max-frames", type=positive_int, default=None,
                     help="use at most this many frames (after --start and --stride)")
+    ap.add_argument("--fps", type=positive_float, default=None,
+                    help="frame rate of an image folder: timestamps become position / fps "
+                         "(default: numeric file stems as seconds, else the position)")
     ap.add_argument("--depth-prior", metavar="DIR",
                     help="metric depth per frame: a folder of npy/npz/16-bit png maps at the "
                          "input resolution, named like the input images or by frame index, or a "
@@ -93,7 +96,7 @@ def _is_number(s: str) -> bool:
 
 def open_input(args):
     return open_source(args.input, stride=args.stride, start=args.start, end=args.end,
-                       max_frames=args.max_frames)
+                       max_frames=args.max_frames, fps=args.fps)
 
 
 def main(argv=None) -> int:

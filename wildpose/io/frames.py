@@ -12,8 +12,9 @@ Timestamps (seconds, float):
 
 - video: the container's presentation time (``CAP_PROP_POS_MSEC``), or ``index / fps`` where
   the container gives none;
-- image folder: the numeric file stems when every stem is a number (``1305031102.175.png``,
-  ``00012.png``), otherwise the index;
+- image folder: ``position / fps`` when ``fps`` is given; otherwise the numeric file stems
+  when every stem is a number (``1305031102.175.png``, ``00012.png``: then frame numbers
+  read as seconds), otherwise the position in the sorted folder;
 - TUM folder (``rgb.txt`` of ``timestamp path`` lines): the listed timestamps.
 """
 
@@ -155,7 +156,8 @@ class FrameSource(ABC):
 
 
 def open_source(path: str | Path, *, stride: int = 1, start: int = 0, end: int | None = None,
-                max_frames: int | None = None, min_frames: int = 2) -> FrameSource:
+                max_frames: int | None = None, min_frames: int = 2,
+                fps: float | None = None) -> FrameSource:
     """Opens a video file, an image folder or a TUM RGB-D folder as a :class:`FrameSource`.
 
     path: a video (mp4, mov, avi, mkv, m4v, webm), a folder of png/jpg/jpeg images (natural
@@ -163,6 +165,8 @@ def open_source(path: str | Path, *, stride: int = 1, start: int = 0, end: int |
     stride, start, end, max_frames: frame selection (see :class:`FrameSelection`).
     min_frames: raise InputError unless the selection yields at least this many frames
         (checked now, before any heavy work; 0 disables the check).
+    fps: frame rate of an image folder: its timestamps become ``position / fps`` (videos
+        and TUM folders carry their own timestamps, and refuse it).
 
     One frame (the first selected image; a video's first frame) is read to learn the image
     size, so an unreadable input fails here with a message naming the file.
@@ -171,9 +175,14 @@ def open_source(path: str | Path, *, stride: int = 1, start: int = 0, end: int |
     selection = FrameSelection(stride, start, end, max_frames)
     if not path.exists():
         raise MissingInputError(f"input not found: {path}")
+    is_folder = path.is_dir() and not (path / "rgb.txt").is_file()
+    if fps is not None and not (is_folder and np.isfinite(fps) and fps > 0):
+        raise InputError(f"a frame rate (fps {fps}) applies to an image folder, and must be "
+                         "positive" if is_folder else
+                         f"{path} carries its own timestamps; a frame rate (fps) applies only "
+                         "to an image folder")
     if path.is_dir():
-        source = (_tum_source(path, selection) if (path / "rgb.txt").is_file()
-                  else _folder_source(path, selection))
+        source = _folder_source(path, selection, fps) if is_folder else _tum_source(path, selection)
     elif path.suffix.lower() in VIDEO_EXTENSIONS:
         source = _VideoSource(path, selection)
     else:
@@ -260,7 +269,7 @@ def _natural_key(name: str):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
-def _folder_source(folder: Path, selection: FrameSelection) -> _ListSource:
+def _folder_source(folder: Path, selection: FrameSelection, fps: float | None) -> _ListSource:
     files = [f for f in folder.iterdir()
              if f.is_file() and f.suffix.lower() in IMAGE_EXTENSIONS]
     if not files:
@@ -274,6 +283,8 @@ def _folder_source(folder: Path, selection: FrameSelection) -> _ListSource:
     else:
         files.sort(key=lambda f: _natural_key(f.name))
         times = np.arange(len(files), dtype=np.float64)
+    if fps is not None:
+        times = np.arange(len(files), dtype=np.float64) / fps
     return _file_source("images", folder, files, times, selection)
 
 
