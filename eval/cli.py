@@ -17,13 +17,16 @@ from pathlib import Path
 
 import yaml
 
-from wildpose.cli.common import positive_int, run_command
+from wildpose import __version__
+from wildpose.cli.common import positive_float, positive_int, run_command
+from wildpose.errors import InputError, MissingInputError
 
 __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="wp-eval", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     def common(p):
@@ -39,8 +42,8 @@ def _parser() -> argparse.ArgumentParser:
     pose = sub.add_parser("pose", help="camera tracking (ATE) benchmark")
     common(pose)
     pose.add_argument("--alignment", choices=["sim3", "se3", "none"], help="override the protocol's")
-    pose.add_argument("--max-gap", type=float, help="timestamp association gap [s]")
-    pose.add_argument("--min-coverage", type=float, default=0.5,
+    pose.add_argument("--max-gap", type=positive_float, help="timestamp association gap [s]")
+    pose.add_argument("--min-coverage", type=_fraction, default=0.5,
                       help="fraction of GT frames a prediction must match (default 0.5)")
 
     depth = sub.add_parser("depth", help="video depth benchmark")
@@ -61,6 +64,25 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _read_config(path: Path) -> dict:
+    if not path.is_file():
+        raise MissingInputError(f"--config file not found: {path}")
+    try:
+        config = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise InputError(f"--config {path} is not valid YAML: {exc}") from None
+    if config is not None and not isinstance(config, dict):
+        raise InputError(f"--config {path} must hold a mapping of pipeline options")
+    return config
+
+
+def _fraction(text: str) -> float:
+    value = positive_float(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"{text} is not a fraction in (0, 1]")
+    return value
+
+
 def _run(args) -> Path:
     from eval import runner
     from eval.metrics.depth import DepthEvalConfig
@@ -71,7 +93,7 @@ def _run(args) -> Path:
 
     protocol = protocol_for(args.dataset, args.command)
     out = args.out or Path(f"wp-eval-{protocol.name}-{args.command}")
-    config = yaml.safe_load(args.config.read_text()) if args.config else None
+    config = _read_config(args.config) if args.config else None
     kw = dict(sequences=args.sequences, pred_dir=args.pred, pipeline=args.pipeline, config=config,
               overwrite=args.overwrite)
     if args.command == "pose":

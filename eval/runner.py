@@ -125,8 +125,17 @@ def _match(seq: Sequence, pred: Prediction, max_gap: float, min_coverage: float)
     valid = np.nonzero(seq.gt_valid)[0]
     if valid.size == 0:
         raise InputError(f"sequence {seq.name!r}: no selected frame has a ground-truth pose")
-    ip, j = associate(pred.timestamps, seq.timestamps[valid], max_gap)
-    ig = valid[j]
+    if pred.frame_indices is not None and seq.meta.get("fps"):
+        # The dataset has no clock (its timestamps are index / fps) and a prediction's own
+        # need not agree with it (wp-pose reads numeric image stems as seconds), so its
+        # frames pair by the frame index it records.
+        fi = pred.frame_indices
+        inside = (fi >= 0) & (fi < len(seq))
+        ip = np.flatnonzero(inside)[seq.gt_valid[fi[inside]]]
+        ig = fi[ip]
+    else:
+        ip, j = associate(pred.timestamps, seq.timestamps[valid], max_gap)
+        ig = valid[j]
     if len(ip) < 2:
         raise InputError(
             f"{src}: only {len(ip)} of its {len(pred.timestamps)} poses lie within {max_gap} s of a "

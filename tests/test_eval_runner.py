@@ -66,6 +66,20 @@ def test_pred_dir_on_real_hololens_via_cli(shared_data, tmp_path):
     assert float(_rows(out / "per_sequence.csv")[0]["ate_rmse_m"]) > 5 * expected  # scale 0.5 uncorrected
 
 
+def test_a_clockless_dataset_pairs_frames_by_index(shared_data, tmp_path):
+    # wp-pose on hololens-000/rgb reads the stems 00003... as seconds; the dataset's clock
+    # is index / 30. The frames must still pair one to one.
+    seq = datasets.load("hololens", shared_data, "hololens-000")
+    pred = _noisy(seq.gt_c2w, np.random.default_rng(0), 0.02)
+    _write_pred(tmp_path / "pred" / "hololens-000", pred, 3.0 + np.arange(len(pred)))
+    out = tmp_path / "report"
+    assert main(["pose", "--dataset", "hololens", "--root", str(shared_data), "--pred",
+                 str(tmp_path / "pred"), "--out", str(out)]) == 0
+    row = _rows(out / "per_sequence.csv")[0]
+    assert int(row["matched"]) == 373
+    assert float(row["ate_rmse_m"]) == pytest.approx(ate(pred, seq.gt_c2w).rmse, rel=1e-9)
+
+
 def test_injected_pipeline_on_real_kitti_writes_runtime(shared_data, tmp_path):
     seq = datasets.load("kitti", shared_data, "kitti-06-first51")
     calls = []

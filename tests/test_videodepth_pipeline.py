@@ -269,3 +269,30 @@ def test_propagated_disparity_of_chosen_frames_equals_the_full_run():
     part = vp.propagate_keyframe_disparity(disps, np.array([0, 3, 6]), c2w, K, positions=[1, 4, 5])
     assert np.array_equal(part, full[[1, 4, 5]])
     assert np.array_equal(full[3], disps[1]) and not np.array_equal(full[1], disps[0])
+
+
+def test_a_failed_rerun_keeps_the_earlier_results_and_a_rerun_leaves_no_stale_ones(tmp_path, capsys):
+    from videodepth.cli import main
+    from wildpose.synth import SceneConfig, generate, write_tum
+
+    seq = generate(SceneConfig(height=96, width=128, frames=8, motion="lateral", dynamic=1, seed=4))
+    scene = write_tum(seq, tmp_path / "scene", video=False)
+    out = tmp_path / "result"
+    base = [str(scene), "--intrinsics", *map(str, seq.intrinsics), "--out", str(out), "--quiet",
+            "--cvd-iters", "5", "5", "--no-preview"]
+    assert main(base + ["--mesh"]) == 0
+    before = sorted(p.name for p in out.iterdir())
+    depth = (out / "depth.npz").read_bytes()
+    # Tracking succeeds, then the depth stage refuses (1 frame in 100 of 8 leaves 1): the
+    # earlier folder is whole, nothing temporary is left.
+    assert main(base + ["--overwrite", "--depth-every", "100"]) == 2
+    assert "--depth-every" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == before and "mesh.ply" in before
+    assert (out / "depth.npz").read_bytes() == depth
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result", "scene"]
+    # The depth stage alone, again without --mesh: the earlier mesh goes with the old run.
+    assert main(["--pose-dir", str(out), "--overwrite", "--quiet", "--cvd-iters", "5", "5",
+                 "--no-preview"]) == 0
+    assert not (out / "mesh.ply").exists() and (out / "depth.npz").is_file()
+    assert main(["--pose-dir", str(out), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert "no --out" in capsys.readouterr().err

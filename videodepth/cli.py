@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -44,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Adam iterations of the two optimisation stages (default: "
                          f"{CVDConfig.stage1_iters} {CVDConfig.stage2_iters})")
     ap.add_argument("--window", type=positive_int, default=CVDConfig.window,
-                    help="frames per optimisation window (bounds memory)")
+                    help="frames per optimisation window, more than the 16 that consecutive windows "
+                         "share (bounds memory)")
     ap.add_argument("--depth-every", type=positive_int, default=1, metavar="K",
                     help="depth for every K-th tracked frame only; the pose stage still tracks "
                          "all frames, which gives better poses than --stride K (default 1)")
@@ -53,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def depth_config(args) -> DepthStageConfig:
     """The depth stage's settings from wp-depth's arguments."""
+    if args.window <= CVDConfig.overlap:
+        raise WildPoseError(f"--window must be more than the {CVDConfig.overlap} frames that "
+                            f"consecutive windows share, got {args.window}")
     cvd = CVDConfig(stage1_iters=args.cvd_iters[0], stage2_iters=args.cvd_iters[1],
                     window=args.window, device=args.device)
     return DepthStageConfig(cvd=cvd, mesh=args.mesh, mesh_formats=args.mesh_formats,
@@ -72,15 +77,20 @@ def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     tune_allocator()
-    return run_command("wp-depth", lambda: _run(args), errors=(WildPoseError, OSError, ImportError))
+    command = ["wp-depth", *(sys.argv[1:] if argv is None else argv)]
+    return run_command("wp-depth", lambda: _run(args, command),
+                       errors=(WildPoseError, OSError, ImportError))
 
 
-def _run(args) -> int:
+def _run(args, command: list[str]) -> int:
     progress = not args.quiet
     cfg = depth_config(args)
     t = time.perf_counter()
     prior = dict(depth_prior=args.depth_prior, depth_scale=args.depth_scale)
     if args.pose_dir:
+        if args.input or args.out:
+            raise WildPoseError("--pose-dir runs the depth stage in that folder, on the input its "
+                                "run.json names: give no input video and no --out with it")
         out = Path(args.pose_dir)
         summary = run_depth(out, None, config=cfg, overwrite=args.overwrite,
                             progress=progress, **prior)
@@ -93,9 +103,10 @@ def _run(args) -> int:
             out = Path(args.out or "wp_example")
         else:
             frames, intrinsics, pose_cfg = open_input(args), calibration(args), pose_config(args)
-            out = Path(args.out or f"{Path(args.input).with_suffix('')}_wildpose")
+            stem = Path(os.path.abspath(args.input))  # also for "." and "dir/"
+            out = Path(args.out or stem.with_name(f"{stem.stem}_wildpose"))
         run_video_depth(frames, intrinsics, out, config=VideoDepthConfig(pose_cfg, cfg),
-                        overwrite=args.overwrite, progress=progress, **prior)
+                        overwrite=args.overwrite, progress=progress, command=command, **prior)
         summary = json.loads((out / "depth_run.json").read_text())
     tm = summary["timings_s"]
     every = (f" (1 in {summary['every']} of {summary['pose_frames']} tracked)"

@@ -37,6 +37,7 @@ from scipy import ndimage
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
 from wildpose.io.config import config_from_mapping
 from wildpose.io.frames import FrameSource
+from wildpose.io.outputs import OutputFolder
 from wildpose.io.atomic import atomic_path, atomic_write_text
 from wildpose.pipeline import PoseConfig, run_pose
 from wildpose.runtime import progress_bar
@@ -52,7 +53,8 @@ __all__ = ["DepthStageConfig", "VideoDepthConfig", "run_depth", "run_video_depth
 
 # Everything the depth stage adds to a pose folder (files and folders).
 DEPTH_OUTPUTS = ("depth.npz", "depth", "points.ply", "mesh.ply", "mesh.obj", "mesh.glb",
-                 "sparse", "images", "transforms.json", "preview.mp4", "depth_run.json")
+                 "sparse", "images", "transforms.json", "depth_exr", "preview.mp4",
+                 "depth_run.json")
 _EXPORTS = ("colmap", "nerfstudio", "exr")
 _MESH_FORMATS = ("ply", "obj", "glb")
 
@@ -156,22 +158,32 @@ def propagate_keyframe_disparity(disps: np.ndarray, keyframes: np.ndarray, c2w: 
     return out
 
 
+def recorded_source(pose, required: bool = True):
+    """The pose folder's input as run.json records it (path and frame selection), or None
+    when it records none and ``required`` is False."""
+    from wildpose.io.frames import open_source
+
+    spec = pose.run_info.get("input", {})
+    path = spec.get("path")
+    if not path:
+        if not required:
+            return None
+        raise MissingInputError("run.json names no input path; pass the frames to run_depth")
+    if not Path(path).exists():
+        raise MissingInputError(f"the input named in run.json is gone: {path}")
+    sel = spec.get("selection", {})
+    return open_source(path, stride=sel.get("stride", 1), start=sel.get("start", 0),
+                       end=sel.get("end"), max_frames=sel.get("max_frames"), min_frames=0,
+                       fps=spec.get("fps"))
+
+
 def _read_frames(pose, frames, pre, positions: np.ndarray) -> np.ndarray:
     """Working-resolution frames ``[M, h, w, 3]`` of the pose folder's frames at
     ``positions``; ``frames``, when given, holds all N of the pose folder's frames."""
     n = len(pose.frame_indices)
     if frames is None:
-        from wildpose.io.frames import open_source
-
-        spec = pose.run_info.get("input", {})
-        path = spec.get("path")
-        if not path:
-            raise MissingInputError("run.json names no input path; pass the frames to run_depth")
-        if not Path(path).exists():
-            raise MissingInputError(f"the input named in run.json is gone: {path}")
-        sel = spec.get("selection", {})
-        source = open_source(path, stride=sel.get("stride", 1), start=sel.get("start", 0),
-                             end=sel.get("end"), max_frames=sel.get("max_frames"), min_frames=0)
+        source = recorded_source(pose)
+        path = source.path
         wanted = {int(pose.frame_indices[p]): k for k, p in enumerate(positions)}
         out = [None] * len(positions)
         for fr in source:
@@ -224,7 +236,8 @@ def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: n
     from wildpose.io.depth_prior import FileDepthPrior
 
     needed = pose.frame_indices[np.union1d(pose.keyframe_indices, positions)]
-    prior = FileDepthPrior(folder, pre, scale=scale, frames=needed)  # checks them all now
+    source = recorded_source(pose, required=False)  # a TUM prior is matched by its timestamps
+    prior = FileDepthPrior(folder, pre, source=source, scale=scale, frames=needed)
     dummy = torch.zeros(1)
 
     def disparity(position: int) -> np.ndarray:
@@ -251,7 +264,10 @@ def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: n
 
 # ----------------------------------------------------------------------------- outputs
 def _move_into(tmp: Path, folder: Path) -> None:
-    """Move every entry of ``tmp`` into ``folder``, replacing same-named entries."""
+    """Move every entry of ``tmp`` into ``folder``, replacing same-named entries, then remove
+    the depth outputs of an earlier run that this one did not write (a mesh, an export), so
+    the folder holds one run's results only."""
+    written = {entry.name for entry in tmp.iterdir()}
     for entry in sorted(tmp.iterdir()):
         dst = folder / entry.name
         if dst.is_dir():
@@ -261,6 +277,10 @@ def _move_into(tmp: Path, folder: Path) -> None:
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(entry, dst)
+    for name in DEPTH_OUTPUTS:
+        stale = folder / name
+        if name not in written and (stale.exists() or stale.is_symlink()):
+            shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
 
 
 def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | None = None,
@@ -399,9 +419,11 @@ class VideoDepthConfig:
 def run_video_depth(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,
                     config: VideoDepthConfig | dict | None = None, overwrite: bool = False,
                     depth_prior: str | Path | None = None, depth_scale: float | None = None,
-                    progress: bool = True) -> Path:
+                    progress: bool = True, command: list[str] | None = None) -> Path:
     """Pose stage, then depth stage, into one folder: what ``wp-depth VIDEO`` runs, with the
-    pipeline signature of ``wp-eval`` (:mod:`eval.runner`).
+    pipeline signature of ``wp-eval`` (:mod:`eval.runner`). Both stages write into a
+    temporary folder that replaces ``out_dir`` only when both are done, so a failure in the
+    depth stage loses no earlier result.
 
     Args:
         frames: a video / image-folder / TUM-folder path, a frame source, or RGB uint8 images
@@ -411,17 +433,23 @@ def run_video_depth(frames, intrinsics, out_dir: str | Path, *, timestamps=None,
             :func:`wildpose.pipeline.run_pose`.
         config: a :class:`VideoDepthConfig`, or a mapping ``{"pose": {...}, "depth": {...}}``
             of their fields (``wp-eval --config``).
+        command: the command line, for run.json.
     Returns:
         ``out_dir``.
     """
     cfg = config_from_mapping(VideoDepthConfig, config)
-    out_dir = Path(out_dir)
     if not isinstance(frames, (str, Path, FrameSource, np.ndarray)):
         frames = np.stack(list(frames)) if frames is not None else frames
-    run_pose(frames, intrinsics, out_dir, timestamps=timestamps, distortion=distortion,
-             config=cfg.pose, overwrite=overwrite, depth_prior=depth_prior,
-             depth_scale=depth_scale, progress=progress)
-    arrays = frames if isinstance(frames, np.ndarray) else None  # paths and sources: re-read
-    run_depth(out_dir, arrays, depth_prior=depth_prior, depth_scale=depth_scale,
-              config=cfg.depth, overwrite=overwrite, progress=progress)
-    return out_dir
+    source_path = frames.path if isinstance(frames, FrameSource) else (
+        frames if isinstance(frames, (str, Path)) else None)
+    output = OutputFolder(out_dir, overwrite=overwrite, marker="run.json",
+                          inputs=[source_path, depth_prior])
+    with output as tmp:
+        # run_pose builds its folder beside tmp and renames it onto tmp (empty until then).
+        run_pose(frames, intrinsics, tmp, timestamps=timestamps, distortion=distortion,
+                 config=cfg.pose, overwrite=True, depth_prior=depth_prior,
+                 depth_scale=depth_scale, progress=progress, command=command)
+        arrays = frames if isinstance(frames, np.ndarray) else None  # paths and sources: re-read
+        run_depth(tmp, arrays, depth_prior=depth_prior, depth_scale=depth_scale,
+                  config=cfg.depth, overwrite=True, progress=progress)
+    return output.path

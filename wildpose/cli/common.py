@@ -18,7 +18,7 @@ from collections.abc import Callable
 
 from ..errors import WildPoseError
 
-__all__ = ["run_command", "positive_int", "non_negative_int", "positive_float", "HelpFormatter"]
+__all__ = ["run_command", "positive_int", "at_least_two", "non_negative_int", "positive_float", "HelpFormatter"]
 
 
 class Terminated(BaseException):
@@ -74,6 +74,7 @@ def _number(kind: type, test: Callable, what: str):
 
 
 positive_int = _number(int, lambda v: v > 0, "a positive integer")
+at_least_two = _number(int, lambda v: v >= 2, "an integer of at least 2")
 non_negative_int = _number(int, lambda v: v >= 0, "a non-negative integer")
 positive_float = _number(float, lambda v: v > 0, "a positive number")
 

@@ -14,34 +14,38 @@ import sys
 
 import torch
 
-from wildpose.cli.common import positive_int, run_command
+from wildpose import __version__
+from wildpose.cli.common import (HelpFormatter, at_least_two, non_negative_int, positive_float,
+                                 positive_int, run_command)
 from wildpose.synth.composite import composite, load_posed_rgbd
 from wildpose.synth.config import LAYOUTS, PhotometricConfig, SceneConfig
 from wildpose.synth.motion import CAMERA_MOTIONS
 from wildpose.synth.sequence import generate
+from wildpose.io.outputs import OutputFolder
 from wildpose.synth.writer import write_tum
 
 
 def build_parser() -> argparse.ArgumentParser:
     d = SceneConfig()
     p = argparse.ArgumentParser(prog="wp-synth", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--out", required=True, help="output folder (TUM RGB-D layout)")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.add_argument("--motion", choices=CAMERA_MOTIONS, default=d.motion, help="camera motion")
-    p.add_argument("--layout", choices=LAYOUTS, default=d.layout)
-    p.add_argument("--frames", type=positive_int, default=d.frames)
-    p.add_argument("--fps", type=float, default=d.fps)
-    p.add_argument("--height", type=positive_int, default=d.height)
-    p.add_argument("--width", type=positive_int, default=d.width)
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--layout", choices=LAYOUTS, default=d.layout, help="scene: an indoor room or a street")
+    p.add_argument("--frames", type=at_least_two, default=d.frames, help="frames to render (at least 2)")
+    p.add_argument("--fps", type=positive_float, default=d.fps, help="frame rate (timestamps, rgb.mp4)")
+    p.add_argument("--height", type=positive_int, default=d.height, help="image height, pixels")
+    p.add_argument("--width", type=positive_int, default=d.width, help="image width, pixels")
+    p.add_argument("--seed", type=non_negative_int, default=d.seed, help="random seed of the scene and motions")
     p.add_argument("--speed", type=float, default=d.speed_px,
                    help="mean static image motion per frame, pixels at 512 px width")
-    p.add_argument("--dynamic", type=int, default=d.dynamic, help="independently moving objects")
-    p.add_argument("--transient", type=int, default=d.transient,
+    p.add_argument("--dynamic", type=non_negative_int, default=d.dynamic, help="independently moving objects")
+    p.add_argument("--transient", type=non_negative_int, default=d.transient,
                    help="objects that move during part of the sequence only")
     p.add_argument("--pushed", action="store_true", help="add an object pushed with the camera")
-    p.add_argument("--static", type=int, default=None,
+    p.add_argument("--static", type=non_negative_int, default=None,
                    help=f"static objects (default {d.static_objects}; 0 in composite mode)")
     p.add_argument("--coverage", type=float, default=d.coverage,
                    help="target image fraction covered by moving objects")
@@ -52,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--composite", metavar="DIR", default=None,
                    help="insert the objects into this real static RGB-D sequence "
                         "(rgb/, depth/ in mm, poses.txt, K.txt) instead of a synthetic room")
-    p.add_argument("--start", type=int, default=0, help="composite: first frame")
+    p.add_argument("--start", type=non_negative_int, default=0, help="composite: first frame")
     p.add_argument("--stride", type=positive_int, default=1, help="composite: frame stride")
     p.add_argument("--no-video", action="store_true", help="do not write rgb.mp4")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
@@ -65,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
 
     def body() -> int:
+        OutputFolder(args.out, overwrite=args.overwrite, marker="info.json",
+                     inputs=[args.composite]).check()  # before the rendering, not after
         static = args.static if args.static is not None else (0 if args.composite else SceneConfig().static_objects)
         cfg = SceneConfig(height=args.height, width=args.width, frames=args.frames, fps=args.fps,
                           seed=args.seed, layout=args.layout, motion=args.motion,
@@ -80,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             seq = generate(cfg)
         out = write_tum(seq, args.out, overwrite=args.overwrite, video=not args.no_video,
-                        config=cfg)
+                        config=cfg, inputs=[args.composite])
         print(json.dumps({"out": str(out), "frames": len(seq), **seq.info}))
         return 0
 

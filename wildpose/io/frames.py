@@ -120,6 +120,7 @@ class FrameSource(ABC):
     selection: FrameSelection
     input_names: list[str] | None = None
     input_timestamps: np.ndarray | None = None
+    fps_given: float | None = None  # the frame rate open_source was given (image folders)
 
     @abstractmethod
     def __iter__(self) -> Iterator[Frame]:
@@ -148,6 +149,7 @@ class FrameSource(ABC):
     def describe(self) -> dict[str, Any]:
         """A JSON-ready description (for run.json)."""
         return {"path": None if self.path is None else os.path.abspath(self.path), "kind": self.kind,
+                "fps": self.fps_given,
                 "input_size": list(self.input_size), "num_frames": len(self),
                 "selection": self.selection.describe()}
 
@@ -189,6 +191,7 @@ def open_source(path: str | Path, *, stride: int = 1, start: int = 0, end: int |
         raise InputError(f"unsupported input {path}: expected a video "
                          f"({', '.join(VIDEO_EXTENSIONS)}), an image folder or a TUM folder "
                          "with rgb.txt")
+    source.fps_given = fps
     if min_frames:
         source.check_min_frames(min_frames)
     return source

@@ -55,7 +55,7 @@ class OutputFolder:
 
     def __init__(self, path: str | Path, overwrite: bool = False, *, marker: str | None = None,
                  inputs: Iterable[str | Path] = ()):
-        self.path = Path(path)
+        self.path = Path(os.path.abspath(path))  # "." and "dir/.." have no name to build on
         self.overwrite = overwrite
         self.marker = marker
         self.inputs = [Path(p) for p in inputs if p is not None]
@@ -406,11 +406,17 @@ def read_pose_outputs(folder: str | Path) -> PoseResult:
     missing = [n for n in names if not (folder / n).is_file()]
     if missing:
         raise MissingInputError(f"pose folder {folder} lacks {', '.join(missing)}")
-    with np.load(folder / "poses.npz") as p, np.load(folder / "keyframes.npz") as k, \
-            np.load(folder / "static_prob.npz") as s, np.load(folder / "edges.npz") as e:
-        poses = {n: p[n] for n in p.files}
-        disps, static_prob = k["disps"], s["static_prob"]
-        ii, jj, masks = e["ii"], e["jj"], e["masks"]
+    try:
+        with np.load(folder / "poses.npz") as p, np.load(folder / "keyframes.npz") as k, \
+                np.load(folder / "static_prob.npz") as s, np.load(folder / "edges.npz") as e:
+            poses = {n: p[n] for n in p.files}
+            disps, static_prob = k["disps"], s["static_prob"]
+            ii, jj, masks = e["ii"], e["jj"], e["masks"]
+    except (ValueError, OSError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise InputError(f"pose folder {folder}: a file is damaged or not a wp-pose output "
+                         f"({type(exc).__name__}: {exc})") from None
+    if not {"c2w", "frame_indices", "timestamps", "keyframe_indices"} <= poses.keys():
+        raise InputError(f"pose folder {folder}: poses.npz lacks the arrays of docs/formats.md")
     try:
         run_info = json.loads((folder / "run.json").read_text())
     except json.JSONDecodeError as e:

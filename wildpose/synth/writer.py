@@ -73,7 +73,7 @@ def _jsonable(obj):
 
 
 def write_tum(seq: SynthSequence, out_dir: str | Path, overwrite: bool = False,
-              video: bool = True, config=None) -> Path:
+              video: bool = True, config=None, inputs=()) -> Path:
     """Writes ``seq`` to ``out_dir`` (see the module docstring for the layout).
 
     Args:
@@ -82,12 +82,14 @@ def write_tum(seq: SynthSequence, out_dir: str | Path, overwrite: bool = False,
         overwrite: replace an existing output folder.
         video: also write ``rgb.mp4``.
         config: the :class:`SceneConfig` to record in info.json (optional).
+        inputs: paths the sequence was made from (a composite's source), which ``out_dir``
+            must not be or hold.
 
     Returns:
         The output folder.
     """
     out = Path(out_dir)
-    with OutputFolder(out, overwrite=overwrite, marker="info.json") as tmp:
+    with OutputFolder(out, overwrite=overwrite, marker="info.json", inputs=inputs) as tmp:
         for sub in ("rgb", "depth", "masks", "object_ids"):
             (tmp / sub).mkdir(parents=True)
         names = [f"{t:.6f}.png" for t in seq.timestamps]
