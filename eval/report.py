@@ -112,8 +112,9 @@ def _pose_table(protocol: Protocol, results, alignment: str) -> tuple[list[str],
             mark = "" if n == len(cols) else "\u2020"
             csv_rows.append([label, g, *vals, avg])
             md_rows.append([f"**{label}**", *(_fmt(x, per_dec + 1) for x in vals), _fmt(avg, avg_dec + 1) + mark])
-            if mark:
-                notes.append(f"\u2020 average over the {n} of {len(cols)} sequences evaluated in this run.")
+            note = f"\u2020 average over the {n} of {len(cols)} sequences evaluated in this run."
+            if mark and note not in notes:  # full trajectory and keyframes share it
+                notes.append(note)
     notes.insert(0, f"ATE RMSE [{protocol.unit}], {alignment} alignment"
                  + (", ground truth scale-normalised (first-to-last camera distance)"
                     if protocol.metric == "ate_scale_normalised" else "") + ".")

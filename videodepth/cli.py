@@ -111,10 +111,11 @@ def _run(args, command: list[str]) -> int:
     tm = summary["timings_s"]
     every = (f" (1 in {summary['every']} of {summary['pose_frames']} tracked)"
              if summary["every"] > 1 else "")
+    mesh = f", {summary['mesh_triangles']} mesh triangles" if cfg.mesh else ""
     print(f"wp-depth: {summary['frames']} frames{every}, depth {summary['depth_size'][1]}x"
-          f"{summary['depth_size'][0]}, {summary['points']} points, {summary['mesh_triangles']} "
-          f"mesh triangles; depth stage {tm['total']:.1f} s (CVD {tm['cvd']:.1f} s), total "
-          f"{time.perf_counter() - t:.1f} s -> {out}", file=sys.stderr)
+          f"{summary['depth_size'][0]}, {summary['points']} points{mesh}; depth stage "
+          f"{tm['total']:.1f} s (CVD {tm['cvd']:.1f} s), total {time.perf_counter() - t:.1f} s "
+          f"-> {out}", file=sys.stderr)
     return 0
 
 

@@ -22,6 +22,7 @@ frame with the poses (z-buffered) and hole-filled from the nearest splatted pixe
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -47,6 +48,8 @@ from .export import (openexr, write_colmap_text, write_depth_exr, write_depth_np
                      write_depth_png, write_mesh, write_ply_points, write_preview_video,
                      write_transforms_json)
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
+
+log = logging.getLogger(__name__)
 
 __all__ = ["DepthStageConfig", "VideoDepthConfig", "run_depth", "run_video_depth",
            "propagate_keyframe_disparity", "depth_stage_frames", "DEPTH_OUTPUTS"]
@@ -358,6 +361,9 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
             write_depth_npz(tmp / "depth.npz", depth, unc, frame_indices, Kd,
                             res.init_depth if cfg.save_init else None)
             over = sum(write_depth_png(tmp / "depth" / f"{nm}.png", d) for nm, d in zip(names, depth))
+            if over:
+                log.warning("%d depth pixels lie beyond the 16-bit PNGs' range (65535 / 5000 = "
+                            "13.1 m) and are 0 there; depth.npz holds them", over)
             cloud = fuse_points(depth, small, c2w, Kd, static, unc, cfg.fusion)
             write_ply_points(tmp / "points.ply", cloud)
             bar.update()
