@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 
 import torch
@@ -82,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.composite:
             rgb, depth, c2w, intr = load_posed_rgbd(args.composite, args.start, args.frames,
                                                     args.stride)
+            if len(rgb) < args.frames:
+                logging.getLogger("wp-synth").warning(
+                    "%s holds %d frames from --start %d at --stride %d, fewer than the %d asked "
+                    "for", args.composite, len(rgb), args.start, args.stride, args.frames)
             seq = composite(rgb, depth, c2w, intr, cfg)
         else:
             seq = generate(cfg)
