@@ -41,6 +41,11 @@ def test_tum_layout_association_depth_and_names(tmp_path):
     write_tum_sequence(fr3, 3)
     s3 = datasets.load("tum", tmp_path, "f3/wx")
     assert s3.distortion is None and s3.intrinsics[0] == 535.4
+    # a generated folder's own calibration (wp-synth writes intrinsics.txt) wins
+    (fr3 / "intrinsics.txt").write_text("# fx fy cx cy (pixels)\n40 41 15.5 11.5\n")
+    s3 = datasets.load("tum", tmp_path, "f3/wx")
+    np.testing.assert_allclose(s3.intrinsics, [40, 41, 15.5, 11.5])
+    assert s3.distortion is None
 
 
 def test_tum_bad_inputs_name_the_file(tmp_path):

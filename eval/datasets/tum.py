@@ -2,7 +2,9 @@
 ``rgb.txt``, ``depth.txt``, ``groundtruth.txt``, ``rgb/``, ``depth/`` (16-bit PNG, 5000 / m).
 
 Intrinsics and distortion per camera (freiburg1/2/3) are the dataset's published
-calibration; freiburg3 images are already undistorted.
+calibration; freiburg3 images are already undistorted. A folder that holds its own
+``intrinsics.txt`` (``fx fy cx cy``, as ``wp-synth`` writes) is read with that instead, so a
+generated sequence named like a TUM one can be evaluated at its own resolution.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from eval.datasets.base import Sequence, load_tum_layout
 from wildpose.errors import InputError, MissingInputError
+from wildpose.io.intrinsics import parse_intrinsics
 
 # (fx, fy, cx, cy), (k1, k2, p1, p2, k3) of the colour camera, from the TUM RGB-D website.
 CAMERAS = {
@@ -70,8 +73,12 @@ def find_folder(root: Path, name: str) -> Path:
 def load(root: Path, sequence: str, *, max_gap: float = MAX_GAP) -> Sequence:
     """Load one TUM RGB-D sequence (see module docstring)."""
     name = canonical_name(sequence)
+    folder = find_folder(root, name)
     intr, dist = CAMERAS[camera_of(name)]
-    return load_tum_layout(find_folder(root, name), dataset="tum", intrinsics=np.array(intr),
+    if (folder / "intrinsics.txt").is_file():
+        own = parse_intrinsics(file=folder / "intrinsics.txt")
+        intr, dist = own.intrinsics, own.distortion
+    return load_tum_layout(folder, dataset="tum", intrinsics=np.array(intr),
                            distortion=None if dist is None else np.array(dist),
                            depth_scale=DEPTH_SCALE, max_gap=max_gap)
 
