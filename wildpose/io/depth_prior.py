@@ -43,7 +43,7 @@ from torch import Tensor
 
 from ..errors import InputError, MissingInputError
 from ..frontend.base import DepthPrior
-from .frames import FrameSource, read_tum_listing
+from .frames import FrameSource, nearest_timestamps, read_tum_listing
 from .preprocess import Preprocessor
 
 __all__ = ["FileDepthPrior", "NoDepthPrior", "DEPTH_EXTENSIONS", "read_depth_file"]
@@ -334,13 +334,8 @@ def _associate_tum(listing: Path, folder: Path, source: FrameSource | None) -> d
         times, files = times[keep], [files[k] for k in keep]
     order = np.argsort(times)
     times = times[order]
-    rgb_t = np.asarray(source.input_timestamps, dtype=np.float64)
-    # Nearest depth timestamp for every rgb timestamp.
-    after = np.searchsorted(times, rgb_t)
-    right, left = np.minimum(after, len(times) - 1), np.maximum(after - 1, 0)
-    nearest = np.where(np.abs(times[left] - rgb_t) <= np.abs(times[right] - rgb_t), left, right)
-    ok = np.abs(times[nearest] - rgb_t) <= _TUM_MAX_DT
-    return {int(i): files[order[nearest[i]]] for i in np.flatnonzero(ok)}
+    nearest = nearest_timestamps(times, source.input_timestamps, _TUM_MAX_DT)
+    return {int(i): files[order[nearest[i]]] for i in np.flatnonzero(nearest >= 0)}
 
 
 def _tum_example(listing: Path, source: FrameSource | None, selected: _Selection | None) -> str:

@@ -321,6 +321,18 @@ def read_tum_listing(listing: Path) -> tuple[np.ndarray, list[Path]]:
     return np.array(times), files
 
 
+def nearest_timestamps(times: np.ndarray, query: np.ndarray, max_dt: float) -> np.ndarray:
+    """For each of ``query`` [M], the index of the nearest of the sorted ``times`` [N], or
+    -1 where it is more than ``max_dt`` away (TUM's association of rgb, depth and poses)."""
+    query = np.asarray(query, dtype=np.float64)
+    if len(times) == 0:
+        return np.full(query.shape, -1, dtype=np.int64)
+    after = np.searchsorted(times, query)
+    right, left = np.minimum(after, len(times) - 1), np.maximum(after - 1, 0)
+    nearest = np.where(np.abs(times[left] - query) <= np.abs(times[right] - query), left, right)
+    return np.where(np.abs(times[nearest] - query) <= max_dt, nearest, -1)
+
+
 class _VideoSource(FrameSource):
     kind = "video"
 

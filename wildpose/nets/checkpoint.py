@@ -28,8 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -37,6 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from ..errors import InputError, MissingInputError, OutputExistsError
+from ..io.atomic import atomic_open, atomic_write_text
 from .mast3r import MASt3RBackbone, MASt3RConfig
 from .model import WildPoseConfig, WildPoseNet
 
@@ -115,8 +114,7 @@ def expected_keys(name: str) -> dict[str, tuple[int, ...]]:
 def write_key_list(module: nn.Module, path: str | Path, note: str) -> None:
     """Write the names and shapes of a module's state dict as a key list (atomic)."""
     keys = {k: list(v.shape) for k, v in module.state_dict().items()}
-    _atomic_write(Path(path), lambda f: f.write(
-        json.dumps({"note": note, "keys": keys}, indent=1).encode()))
+    atomic_write_text(path, json.dumps({"note": note, "keys": keys}, indent=1))
 
 
 def read_checkpoint(path: str | Path, allow_pickle: bool = False) -> tuple[dict[str, Tensor], dict]:
@@ -212,19 +210,6 @@ def load_weights(module: nn.Module, state_dict: dict[str, Tensor], key_map: KeyM
     return report
 
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(module: MASt3RBackbone | WildPoseNet, path: str | Path,
                     overwrite: bool = False) -> None:
     """Write ``{'model': state_dict, 'wildpose_config': config}`` atomically.
@@ -242,7 +227,8 @@ def save_checkpoint(module: MASt3RBackbone | WildPoseNet, path: str | Path,
     else:
         raise InputError(f"save_checkpoint: cannot save a {type(module).__name__}")
     obj = {"model": module.state_dict(), "wildpose_config": config}
-    _atomic_write(path, lambda f: torch.save(obj, f))
+    with atomic_open(path) as f:
+        torch.save(obj, f)
 
 
 def load_mast3r_backbone(path: str | Path, allow_partial: bool = False,
