@@ -165,10 +165,13 @@ def plot_trajectory(path: Path, gt_xyz: np.ndarray, est_xyz: np.ndarray, errors:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def write_pose_report(folder: Path, protocol: Protocol, results, *, alignment: str) -> None:
-    """Write the pose report files (see module docstring) into ``folder``."""
+def write_pose_report(folder: Path, protocol: Protocol, results, *, alignment: str,
+                      notes: list[str] | tuple[str, ...] = ()) -> None:
+    """Write the pose report files (see module docstring) into ``folder``; ``notes`` are
+    added to the table's notes (e.g. the sequences that were not evaluated)."""
     folder = Path(folder)
-    header, csv_rows, md_rows, notes = _pose_table(protocol, results, alignment)
+    header, csv_rows, md_rows, table_notes = _pose_table(protocol, results, alignment)
+    notes = table_notes + list(notes)
     title = f"# {protocol.name}: camera tracking\n\n"
     atomic_write_text(folder / "table.md", title + markdown_table(header, md_rows) + "\n" +
                       "\n".join(f"- {n}" for n in notes) + "\n")

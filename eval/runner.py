@@ -15,6 +15,7 @@ its frame range and stride), also for ``--pred`` folders made elsewhere.
 from __future__ import annotations
 
 import importlib
+import logging
 import resource
 import sys
 import time
@@ -26,7 +27,7 @@ import cv2
 import numpy as np
 
 from eval import datasets
-from eval.datasets.base import Sequence
+from eval.datasets.base import MissingSequenceError, Sequence
 from eval.io import Prediction, read_prediction
 from eval.metrics.depth import DepthEvalConfig, DepthMetrics, depth_metrics
 from eval.metrics.masks import MaskScores, mask_scores
@@ -34,6 +35,8 @@ from eval.metrics.trajectory import AteResult, RpeResult, associate, ate, ate_sc
 from eval.protocols import Protocol
 from wildpose.errors import InputError, MissingInputError
 from wildpose.io.outputs import OutputFolder, pose_preprocessor, read_pose_outputs
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "DEPTH_PIPELINE", "POSE_PIPELINE", "DepthSequenceResult", "PoseSequenceResult",
@@ -250,8 +253,25 @@ def _report_folder(out_dir, overwrite: bool, *inputs) -> OutputFolder:
     return OutputFolder(out_dir, overwrite=overwrite, marker="table.md", inputs=inputs)
 
 
-def _sequences(protocol: Protocol, sequences) -> list[str]:
-    return list(sequences) if sequences else list(protocol.sequences)
+def _evaluate_each(protocol: Protocol, sequences, root: Path, evaluate) -> tuple[list, list[str]]:
+    """``evaluate(name)`` for the given sequences, or by default for every sequence of the
+    protocol that is under ``root``: a default run over a partial download scores what is
+    there (each absent one a warning, all of them in the report's notes), while an absent
+    sequence named in ``sequences`` stays an error. Returns (results, notes)."""
+    if sequences:
+        return [evaluate(name) for name in sequences], []
+    results, absent = [], []
+    for name in protocol.sequences:
+        try:
+            results.append(evaluate(name))
+        except MissingSequenceError as e:
+            log.warning("%s: %s; skipped", protocol.name, e)
+            absent.append(name)
+    if not results:
+        raise MissingInputError(f"none of the {len(absent)} {protocol.name} sequences "
+                                f"({', '.join(absent)}) is under {root}")
+    notes = [f"Not under the dataset root, so not evaluated: {', '.join(absent)}."] if absent else []
+    return results, notes
 
 
 def _load_selected(protocol: Protocol, root: Path, name: str, stride: int, dataset_options: dict) -> Sequence:
@@ -325,14 +345,16 @@ def run_pose_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequenc
     if max_gap is not None:
         protocol = replace(protocol, max_gap=max_gap)
     with _report_folder(out_dir, overwrite, root, pred_dir) as tmp:
-        results = []
-        for name in _sequences(protocol, sequences):
+        def one(name):
             seq, pred, timing = _obtain(protocol, root, name, protocol.stride, pred_dir, pipeline,
                                         POSE_PIPELINE, tmp, config, dataset_options or {}, False)
             res = evaluate_pose_prediction(seq, pred, protocol, alignment=alignment, min_coverage=min_coverage)
             res.timing = timing
-            results.append(res)
-        write_pose_report(tmp, protocol, results, alignment=alignment or protocol.alignment)
+            return res
+
+        results, notes = _evaluate_each(protocol, sequences, root, one)
+        write_pose_report(tmp, protocol, results, alignment=alignment or protocol.alignment,
+                          notes=notes)
     return Path(out_dir)
 
 
@@ -356,8 +378,7 @@ def run_depth_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequen
         raise InputError("tracking all frames (--track-all-frames) runs the default depth "
                          "pipeline; it cannot apply to --pred folders or another --pipeline")
     with _report_folder(out_dir, overwrite, root, pred_dir) as tmp:
-        results = []
-        for name in _sequences(protocol, sequences):
+        def one(name):
             if track_all_frames:
                 seq, pred, timing = _obtain_tracking_all(protocol, root, name, stride, tmp, config,
                                                          dataset_options or {})
@@ -366,9 +387,11 @@ def run_depth_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequen
                                             DEPTH_PIPELINE, tmp, config, dataset_options or {}, True)
             res = evaluate_depth_prediction(seq, pred, depth_config, protocol)
             res.timing = timing
-            results.append(res)
-        notes = (f"All frames tracked, depth for 1 frame in {stride} (wp-depth --depth-every "
-                 f"{stride}); the paper's protocol feeds the strided frames.",) \
-            if track_all_frames else ()
-        write_depth_report(tmp, protocol, results, depth_config, notes)
+            return res
+
+        results, notes = _evaluate_each(protocol, sequences, root, one)
+        if track_all_frames:
+            notes.insert(0, f"All frames tracked, depth for 1 frame in {stride} (wp-depth "
+                            f"--depth-every {stride}); the paper's protocol feeds the strided frames.")
+        write_depth_report(tmp, protocol, results, depth_config, tuple(notes))
     return Path(out_dir)

@@ -121,6 +121,35 @@ def test_bonn_report_shows_published_rows_beside_ours(tmp_path):
     assert "average over the 2 of 8" in table
 
 
+def test_a_partial_download_scores_the_sequences_that_are_there(tmp_path, caplog):
+    root = tmp_path / "bonn"
+    preds = tmp_path / "pred"
+    for name in ("rgbd_bonn_balloon", "rgbd_bonn_crowd"):  # 2 of the protocol's 8
+        write_tum_sequence(root / name, 30)
+        seq = datasets.load("bonn", root, name)
+        _write_pred(preds / name, _noisy(seq.gt_c2w, np.random.default_rng(2), 0.01), seq.timestamps)
+    proto = load_protocol("bonn")
+    with caplog.at_level("WARNING"):
+        out = run_pose_benchmark(proto, root, tmp_path / "r", pred_dir=preds)
+    assert sorted(r["sequence"] for r in _rows(out / "per_sequence.csv")) == \
+        ["rgbd_bonn_balloon", "rgbd_bonn_crowd"]
+    absent = [s for s in proto.sequences if s not in ("rgbd_bonn_balloon", "rgbd_bonn_crowd")]
+    assert len(absent) == 6 and all(s in caplog.text for s in absent)
+    table = (out / "table.md").read_text()
+    assert "Not under the dataset root, so not evaluated: " + ", ".join(absent) in table
+    # Named explicitly, an absent sequence is an error; a damaged one always is.
+    with pytest.raises(MissingInputError, match="sequence folder not found"):
+        run_pose_benchmark(proto, root, tmp_path / "r2", pred_dir=preds,
+                           sequences=["rgbd_bonn_balloon", "rgbd_bonn_person_tracking"])
+    (root / "rgbd_bonn_crowd" / "groundtruth.txt").unlink()  # damaged, not absent
+    with pytest.raises(MissingInputError) as err:
+        run_pose_benchmark(proto, root, tmp_path / "r3", pred_dir=preds)
+    assert not isinstance(err.value, datasets.base.MissingSequenceError)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(MissingInputError, match="none of the 8"):
+        run_pose_benchmark(proto, tmp_path / "empty", tmp_path / "r4", pred_dir=preds)
+
+
 def test_depth_stride_report(tmp_path):
     root = tmp_path / "bonn"
     rng = np.random.default_rng(4)

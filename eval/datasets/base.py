@@ -17,9 +17,15 @@ from eval.metrics.trajectory import associate
 from eval.io import read_numeric_rows, read_tum_file
 from wildpose.errors import InputError, MissingInputError
 
-__all__ = ["Sequence", "attach_masks", "load_tum_layout", "png_depth_reader", "read_rgb", "read_tum_list"]
+__all__ = ["Sequence", "MissingSequenceError", "attach_masks", "load_tum_layout",
+           "png_depth_reader", "read_rgb", "read_tum_list"]
 
 DepthReader = Callable[[Path], np.ndarray]
+
+
+class MissingSequenceError(MissingInputError):
+    """The sequence's own folder is not under the dataset root (a partial download), as
+    opposed to a file missing inside a sequence that is there (a damaged one)."""
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -224,7 +230,7 @@ def load_tum_layout(folder: Path, *, dataset: str, intrinsics: np.ndarray,
     """
     folder = Path(folder)
     if not folder.is_dir():
-        raise MissingInputError(f"sequence folder not found: {folder}")
+        raise MissingSequenceError(f"sequence folder not found: {folder}")
     t_rgb, rgb_names = read_tum_list(folder / "rgb.txt")
     gt_file = folder / "groundtruth.txt"
     t_gt, gt = read_tum_groundtruth(gt_file)

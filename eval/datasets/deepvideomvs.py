@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets.base import Sequence, image_size_of, png_depth_reader
+from eval.datasets.base import MissingSequenceError, Sequence, image_size_of, png_depth_reader
 from eval.io import read_matrix_rows, read_numeric_rows
 from wildpose.errors import InputError, MissingInputError
 
@@ -26,7 +26,7 @@ def load(root: Path, sequence: str, *, fps: float = FPS) -> Sequence:
     root = Path(root)
     folder = root if root.name == sequence and _is_seq(root) else root / sequence
     if not folder.is_dir():
-        raise MissingInputError(f"sequence folder not found: {folder}")
+        raise MissingSequenceError(f"sequence folder not found: {folder}")
     frames = sorted(p for p in (folder / "rgb").iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
     if not frames:
         raise MissingInputError(f"no images in {folder / 'rgb'}")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets.base import Sequence, image_size_of
+from eval.datasets.base import MissingSequenceError, Sequence, image_size_of
 from eval.io import read_matrix_rows
 from wildpose.errors import InputError, MissingInputError
 
@@ -48,7 +48,7 @@ def _seq_dir(root: Path, sequence: str) -> Path:
     for cand in (root / sequence, root / "sequences" / sequence, root):
         if (cand / "calib.txt").is_file():
             return cand
-    raise MissingInputError(f"KITTI: no calib.txt for sequence {sequence!r} under {root}")
+    raise MissingSequenceError(f"KITTI: no calib.txt for sequence {sequence!r} under {root}")
 
 
 def load(root: Path, sequence: str, *, camera: int | None = None) -> Sequence:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets.base import Sequence, image_size_of, png_depth_reader
+from eval.datasets.base import MissingSequenceError, Sequence, image_size_of, png_depth_reader
 from eval.io import read_numeric_rows
 from wildpose.errors import InputError, MissingInputError
 
@@ -36,7 +36,7 @@ def load(root: Path, sequence: str) -> Sequence:
     root = Path(root)
     folder = root if root.name == sequence else root / sequence
     if not folder.is_dir():
-        raise MissingInputError(f"ScanNet scene folder not found: {folder}")
+        raise MissingSequenceError(f"ScanNet scene folder not found: {folder}")
     frames = _numbered(folder / "color", ".jpg")
     if not frames:
         raise MissingInputError(f"ScanNet: no numbered .jpg files in {folder / 'color'}")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets.base import Sequence, image_size_of, png_depth_reader
+from eval.datasets.base import MissingSequenceError, Sequence, image_size_of, png_depth_reader
 from eval.io import read_numeric_rows
 from wildpose.errors import InputError, MissingInputError
 
@@ -32,7 +32,7 @@ def _folder(root: Path, sequence: str) -> Path:
     scene = "redkitchen" if scene == "kitchen" else scene
     folder = root / scene / (seq or "seq-01")
     if not folder.is_dir():
-        raise MissingInputError(f"7-Scenes sequence folder not found: {folder}")
+        raise MissingSequenceError(f"7-Scenes sequence folder not found: {folder}")
     return folder
 
 

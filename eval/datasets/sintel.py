@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets.base import Sequence, image_size_of
+from eval.datasets.base import MissingSequenceError, Sequence, image_size_of
 from wildpose.errors import InputError, MissingInputError
 
 TAG = 202021.25
@@ -62,6 +62,8 @@ def load(root: Path, sequence: str, *, render_pass: str = "final") -> Sequence:
     """Load one Sintel sequence with per-frame cameras; ``render_pass`` is ``final`` or ``clean``."""
     tr = _training_dir(root)
     cam_dir, img_dir, depth_dir = tr / "camdata_left" / sequence, tr / render_pass / sequence, tr / "depth" / sequence
+    if not cam_dir.is_dir():
+        raise MissingSequenceError(f"Sintel: sequence {sequence!r} not found ({cam_dir} is missing)")
     cams = sorted(cam_dir.glob("frame_*.cam"))
     if not cams:
         raise MissingInputError(f"Sintel: no frame_*.cam files in {cam_dir}")

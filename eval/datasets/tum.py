@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets.base import Sequence, load_tum_layout
+from eval.datasets.base import MissingSequenceError, Sequence, load_tum_layout
 from wildpose.errors import InputError, MissingInputError
 from wildpose.io.intrinsics import parse_intrinsics
 
@@ -66,7 +66,7 @@ def find_folder(root: Path, name: str) -> Path:
         raise MissingInputError(f"dataset root not found: {root}")
     folder = root / name
     if not folder.is_dir():
-        raise MissingInputError(f"sequence folder not found: {folder}")
+        raise MissingSequenceError(f"sequence folder not found: {folder}")
     return folder
 
 

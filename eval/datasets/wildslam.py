@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.datasets.base import Sequence, load_tum_layout
+from eval.datasets.base import MissingSequenceError, Sequence, load_tum_layout
 from wildpose.errors import InputError, MissingInputError
 
 CX, CY = 643.1209716796875, 365.55963134765625
@@ -44,7 +44,7 @@ def _find(root: Path, name: str) -> Path:
                  root / "Mocap" / "scene1" / name, root / "Mocap" / "scene2" / name):
         if cand.is_dir():
             return cand
-    raise MissingInputError(f"Wild-SLAM sequence {name!r} not found under {root} "
+    raise MissingSequenceError(f"Wild-SLAM sequence {name!r} not found under {root} "
                             "(looked in ., scene1/, scene2/, Mocap/scene{1,2}/)")
 
 
