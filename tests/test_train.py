@@ -301,8 +301,10 @@ def test_wp_train_command(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["--stage", "static", "--backbone", str(tmp_path / "bb.pth"), "--out", str(out),
             "--net-size", "tiny", "--size", "64", "96", "--steps", "1", "--batch", "1",
-            "--iters", "2", "--frames", "4", "--quiet"]
+            "--iters", "2", "--frames", "4", "--val-clips", "1", "--quiet"]
     assert wp_train(args) == 0
+    lines = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines if "val_rot_deg" in r] == [0, 1]
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["step"] == 1 and (out / "wildpose.pth").is_file()
     load_wildpose_net(out / "wildpose.pth")  # loads strictly

@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=non_negative_int, default=d.seed, help="seed of the clip draws")
     p.add_argument("--save-every", type=positive_int, default=d.save_every,
                    help="write state.pt and wildpose.pth every this many steps")
+    p.add_argument("--val-clips", type=non_negative_int, default=d.val_clips,
+                   help="held-out clips scored before training, every --val-every steps and at "
+                        "the end (log.jsonl val_* lines)")
+    p.add_argument("--val-every", type=positive_int, default=d.val_every, help="steps between scorings")
     p.add_argument("--net-size", choices=["full", "tiny"], default="full",
                    help="network sizes when not --init: the published ones, or the tiny test "
                         "configuration (for smoke runs with a tiny backbone)")
@@ -86,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--size {clip.size[0]} {clip.size[1]}: both must be multiples of 16")
         cfg = TrainConfig(stage=args.stage, steps=args.steps, lr=args.lr, batch=args.batch,
                           iters=args.iters, seed=args.seed, save_every=args.save_every,
-                          workers=args.workers, clip=clip)
+                          workers=args.workers, val_clips=args.val_clips,
+                          val_every=args.val_every, clip=clip)
         if args.data == ["synth"]:
             source = SynthClips(clip, dynamic=STAGES[args.stage].dynamic)
         elif "synth" in args.data:
