@@ -55,3 +55,33 @@ def test_argument_types_refuse_non_positive_numbers():
     for bad in ("0", "-1", "x"):
         with pytest.raises(argparse.ArgumentTypeError):
             positive_int(bad)
+
+
+def test_ctrl_c_while_a_command_starts_is_one_line(monkeypatch, capsys):
+    import importlib
+
+    from wildpose.cli import launch
+
+    def interrupted(name):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(importlib, "import_module", interrupted)
+    assert launch.wp_pose() == 130
+    assert capsys.readouterr().err == "\nwp-pose: interrupted while starting\n"
+
+
+def test_every_console_script_reaches_its_command(monkeypatch, capsys):
+    import sys
+    import tomllib
+    from pathlib import Path
+
+    from wildpose.cli import launch
+
+    scripts = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts and all(v.startswith("wildpose.cli.launch:") for v in scripts.values())
+    for prog, target in scripts.items():
+        monkeypatch.setattr(sys, "argv", [prog, "--version"])
+        with pytest.raises(SystemExit) as done:
+            getattr(launch, target.split(":")[1])()
+        assert done.value.code == 0
+        assert capsys.readouterr().out.startswith(prog)

@@ -78,7 +78,9 @@ class TrainConfig:
     iters: int = 15
     gamma: float = 0.9
     w_pose: float = 10.0
-    """Loss weights: DROID-SLAM's (pose 10, residual 0.01, flow 0.05); the paper gives none."""
+    """Loss weights: DROID-SLAM's (pose 10, residual 0.01, flow 0.05); the paper gives none.
+    DROID's pose term sums |tau| + |phi|; the paper's averages them (:func:`pose_loss`),
+    half of DROID's at the same weight."""
     w_residual: float = 0.01
     w_flow: float = 0.05
     w_mask: float = 1.0
