@@ -46,6 +46,8 @@ def _parse(argv=None):
     p.add_argument("--learn", type=int, default=0, help="train this many steps and validate")
     p.add_argument("--val", type=int, default=4, help="held-out validation clips")
     p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--no-checkpoint", action="store_true",
+                   help="keep the update network's activations (more memory, no recompute)")
     p.add_argument("--workers", type=int, default=0, help="clip worker processes of --learn")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     return p.parse_args(argv)
@@ -71,7 +73,7 @@ def main(argv=None) -> int:
     clip_cfg = ClipConfig(frames=args.frames, size=tuple(args.size), augment=augment)
     cfg = TrainConfig(stage=args.stage, steps=max(args.learn, 1), batch=1, iters=args.iters,
                       lr=args.lr, clip=clip_cfg, save_every=10 ** 9,
-                      workers=args.workers)
+                      workers=args.workers, checkpoint=not args.no_checkpoint)
     source = SynthClips(clip_cfg, dynamic=STAGES[args.stage].dynamic)
     rng = np.random.default_rng(12345)
 
@@ -83,7 +85,8 @@ def main(argv=None) -> int:
     prepare_s = (time.perf_counter() - t) / len(clips)
     clips = [c.to(device) for c in clips]
 
-    operator, masker = learned_frontend(backbone, net, device, LearnedFrontendConfig())
+    operator, masker = learned_frontend(backbone, net, device,
+                                        LearnedFrontendConfig(checkpoint=cfg.checkpoint))
     params = [p for n, p in net.named_parameters() if n.split(".")[0] in STAGES[args.stage].trains]
     optimizer = torch.optim.Adam(params, lr=1e-4)
     if device.type == "cuda":
@@ -109,7 +112,8 @@ def main(argv=None) -> int:
               if device.type == "cuda" else f"cpu ({platform.processor() or platform.machine()}, "
                                             f"{torch.get_num_threads()} threads)",
               "stage": args.stage, "size": list(args.size), "frames": args.frames,
-              "iters": args.iters, "tiny": args.tiny, "augment": augment}
+              "iters": args.iters, "tiny": args.tiny, "augment": augment,
+              "checkpoint": cfg.checkpoint}
 
     if args.learn:
         torch.manual_seed(0)

@@ -336,3 +336,20 @@ def test_clip_workers_make_the_same_clips_as_the_main_process():
                 assert torch.equal(a.poses, b.poses) and torch.equal(a.disps, b.disps)
     first = ClipFeed(source, cc, seed=3, batch=2).clips(0)
     assert not torch.equal(first[0].images, first[1].images)  # each clip its own draw
+
+
+def test_recomputing_activations_gives_the_same_gradients():
+    from wildpose.frontend.learned import LearnedFrontendConfig, learned_frontend
+    from wildpose.train import clip_loss
+
+    clip = prepare_clip(_static_raw(), ClipConfig(size=SIZE, augment=False), np.random.default_rng(0))
+    grads = []
+    for checkpoint in (False, True):
+        bb, net = _tiny()
+        op, mk = learned_frontend(bb, net, "cpu", LearnedFrontendConfig(checkpoint=checkpoint))
+        loss, _ = clip_loss(op, mk, clip, TrainConfig(stage="static", iters=3))
+        loss.backward()
+        grads.append({n: p.grad for n, p in net.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 20
+    for n, g in grads[0].items():
+        torch.testing.assert_close(grads[1][n], g, rtol=1e-4, atol=1e-7, msg=n)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+import torch.utils.checkpoint
 from torch import Tensor
 
 from ..errors import InputError, MissingInputError, MissingPackageError
@@ -63,6 +64,10 @@ class LearnedFrontendConfig:
     """Edges per batch of the pair decoder + mask head (bounds peak memory)."""
     motion_clamp: float = 64.0
     """Clamp of the motion features in pixels (DROID)."""
+    checkpoint: bool = False
+    """Recompute the update network's activations in the backward pass instead of keeping
+    them (training: the paper's 15 unrolled iterations over 24 edges at 384x512 kept
+    ~1.1 GB per iteration in float32; only the inputs are kept then)."""
 
 
 def _check_image(image: Tensor, who: str) -> None:
@@ -206,9 +211,13 @@ class LearnedUpdateOperator(UpdateOperator):
         groups = frames_i.get("index")
         if groups is None:
             groups = torch.arange(e, device=c.device)
+        args = (state["net"], _need(frames_i, "inp", who), corr, motion, groups.to(c.device))
         with self.features.autocast():
-            net, delta, weight, eta, upmask = self.net.update(
-                state["net"], _need(frames_i, "inp", who), corr, motion, groups.to(c.device))
+            if self.config.checkpoint and torch.is_grad_enabled():
+                net, delta, weight, eta, upmask = torch.utils.checkpoint.checkpoint(
+                    self.net.update, *args, use_reentrant=False)
+            else:
+                net, delta, weight, eta, upmask = self.net.update(*args)
         target = c + delta.float()
         new_state = dict(state, net=net.float(), target=target,
                          has_target=torch.ones_like(state["has_target"]))

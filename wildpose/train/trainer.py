@@ -89,6 +89,9 @@ class TrainConfig:
     seed: int = 0
     workers: int = 0
     """Processes that make clips ahead of the optimiser (0: made in this process)."""
+    checkpoint: bool = True
+    """Recompute the update network's activations in the backward pass (the same
+    gradients; see :class:`~wildpose.frontend.learned.LearnedFrontendConfig`)."""
     save_every: int = 500
     val_clips: int = 0
     """Held-out clips (drawn from the same source, never trained on, not augmented) scored
@@ -203,7 +206,8 @@ def train(net: WildPoseNet, backbone: MASt3RBackbone, source, out: str | Path,
     lr = cfg.lr or stage.lr
     batch = cfg.batch or stage.batch
     params = _set_trainable(net, stage.trains)
-    operator, masker = learned_frontend(backbone, net, device, LearnedFrontendConfig())
+    operator, masker = learned_frontend(backbone, net, device,
+                                        LearnedFrontendConfig(checkpoint=cfg.checkpoint))
     out.mkdir(parents=True, exist_ok=True)
     net.train()
     optimizer = torch.optim.Adam(params, lr=lr)
