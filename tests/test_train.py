@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -353,3 +354,29 @@ def test_recomputing_activations_gives_the_same_gradients():
     assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 20
     for n, g in grads[0].items():
         torch.testing.assert_close(grads[1][n], g, rtol=1e-4, atol=1e-7, msg=n)
+
+
+def test_folder_clips_on_real_posed_rgbd_warp_one_view_onto_another(shared_data):
+    """hololens-000 (rgb/, depth/ in mm, poses.txt, K.txt): after the random zoom and crop,
+    the clip's ground-truth poses, disparities and intrinsics carry frame 1's pixels onto
+    frame 0's (the photometric error at the true correspondences is far below that of the
+    unwarped images), so every convention on the way agrees on real data."""
+    folder = shared_data / "hololens-000"
+    if not folder.is_dir():
+        pytest.skip("hololens-000 not in ../shared/data")
+    cc = ClipConfig(size=(192, 256), frames=3, max_gap=4)
+    raw = FolderClips([folder], cc).draw(np.random.default_rng(4))
+    assert not raw.has_masks and raw.dynamic is None
+    clip = prepare_clip(raw, replace(cc, augment=False, max_zoom=0.25), np.random.default_rng(1))
+    h, w = clip.disps.shape[1:]
+    small = F.avg_pool2d(clip.images, 8)  # [T, 3, h, w], the 1/8 cells' colours
+    proj = projective_transform(clip.poses, clip.disps, clip.intrinsics, torch.tensor([0]),
+                                torch.tensor([1]))
+    xy = proj.coords[0]
+    grid = torch.stack([2 * xy[..., 0] / (w - 1) - 1, 2 * xy[..., 1] / (h - 1) - 1], -1)
+    warped = F.grid_sample(small[1:2], grid[None], align_corners=True)[0]
+    inside = proj.valid[0] & (clip.disps[0] > 0) & (grid.abs() < 0.95).all(-1)
+    assert inside.float().mean() > 0.3
+    err_warp = (warped - small[0]).abs().mean(0)[inside].mean()
+    err_none = (small[1] - small[0]).abs().mean(0)[inside].mean()
+    assert float(err_warp) < 0.3 * float(err_none), (float(err_warp), float(err_none))

@@ -29,22 +29,15 @@ from wildpose.synth.texture import TextureBank
 _REAL_DEPTH_RTOL = 0.03
 
 
-def load_posed_rgbd(root: str | Path, start: int = 0, count: int | None = None,
-                    stride: int = 1, depth_scale: float = 1000.0):
-    """Reads a static RGB-D sequence in the hololens-000 layout.
+def posed_rgbd_listing(root: str | Path) -> tuple[list[Path], list[Path], np.ndarray, np.ndarray]:
+    """The files of a posed RGB-D sequence in the hololens-000 layout, unread.
 
-    Layout: ``rgb/*.jpg|png`` and ``depth/*.png`` (uint16, ``depth_scale`` units per metre,
-    0 = missing), matched by sorted order; ``poses.txt``: one camera-to-world 4x4 matrix per
-    line (16 numbers, row-major); ``K.txt``: 3x3 pinhole matrix.
-
-    Args:
-        root: sequence folder.
-        start, count, stride: which frames (file order) to read; count None = all.
-        depth_scale: depth PNG units per metre (1000 = millimetres).
+    Layout: ``rgb/*.jpg|png`` and ``depth/*.png`` (uint16, 0 = missing), matched by sorted
+    order; ``poses.txt``: one camera-to-world 4x4 matrix per line (16 numbers, row-major);
+    ``K.txt``: 3x3 pinhole matrix.
 
     Returns:
-        rgb ``[N, H, W, 3]`` uint8, depth ``[N, H, W]`` float32 metres, c2w ``[N, 4, 4]``
-        float64, intrinsics ``[4]`` float64 (fx, fy, cx, cy).
+        rgb and depth paths [N], c2w ``[N, 4, 4]`` float64, intrinsics ``[4]`` float64.
     """
     root = Path(root)
     for name in ("rgb", "depth", "poses.txt", "K.txt"):
@@ -62,6 +55,23 @@ def load_posed_rgbd(root: str | Path, start: int = 0, count: int | None = None,
     k = np.loadtxt(root / "K.txt")
     if k.shape != (3, 3):
         raise InputError(f"{root / 'K.txt'}: expected a 3x3 matrix, got shape {k.shape}")
+    return rgb_files, depth_files, poses.reshape(-1, 4, 4), np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
+
+
+def load_posed_rgbd(root: str | Path, start: int = 0, count: int | None = None,
+                    stride: int = 1, depth_scale: float = 1000.0):
+    """Reads a static RGB-D sequence in the hololens-000 layout (:func:`posed_rgbd_listing`).
+
+    Args:
+        root: sequence folder.
+        start, count, stride: which frames (file order) to read; count None = all.
+        depth_scale: depth PNG units per metre (1000 = millimetres).
+
+    Returns:
+        rgb ``[N, H, W, 3]`` uint8, depth ``[N, H, W]`` float32 metres, c2w ``[N, 4, 4]``
+        float64, intrinsics ``[4]`` float64 (fx, fy, cx, cy).
+    """
+    rgb_files, depth_files, c2w, intrinsics = posed_rgbd_listing(root)
     stop = len(rgb_files) if count is None else min(len(rgb_files), start + count * stride)
     picks = list(range(start, stop, stride))
     if not picks:
@@ -72,9 +82,8 @@ def load_posed_rgbd(root: str | Path, start: int = 0, count: int | None = None,
         raise InputError(f"{depth_files[picks[0]]}: expected a 16-bit depth PNG, got {depth.dtype}")
     if depth.shape[1:] != rgb.shape[1:3]:
         raise InputError(f"{root}: depth size {depth.shape[1:]} differs from image size {rgb.shape[1:3]}")
-    c2w = poses[picks].reshape(-1, 4, 4)
-    return (np.ascontiguousarray(rgb), (depth / depth_scale).astype(np.float32), c2w,
-            np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]]))
+    return (np.ascontiguousarray(rgb), (depth / depth_scale).astype(np.float32), c2w[picks],
+            intrinsics)
 
 
 def recorded_path(c2w: np.ndarray, times: np.ndarray) -> CameraPath:

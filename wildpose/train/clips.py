@@ -8,10 +8,12 @@ Two sources give the same :class:`RawClip`:
   camera motions, static or with moving objects, 24 frames each as in the paper's Kubric
   set), with the exact per-edge masks (a pixel of frame i is dynamic for edge (i, j) when
   its 3-D point moved between the times of i and j);
-- :class:`FolderClips`: TUM-layout folders (``rgb.txt``, ``depth.txt``,
+- :class:`FolderClips`: posed RGB-D folders: the TUM layout (``rgb.txt``, ``depth.txt``,
   ``groundtruth.txt``, ``intrinsics.txt``; optional ``masks/``), e.g. the output of
-  ``wp-synth``, or TUM RGB-D / Bonn sequences given an ``intrinsics.txt``. A folder's
-  masks are per frame, so an edge's mask is its source frame's.
+  ``wp-synth``, or TUM RGB-D / Bonn sequences given an ``intrinsics.txt``; or the
+  hololens-000 layout (``rgb/``, ``depth/``, ``poses.txt``, ``K.txt``). A folder's masks
+  are per frame, so an edge's mask is its source frame's; a folder without masks counts
+  as static.
 
 :func:`prepare_clip` turns a raw clip into a :class:`Clip` of tensors: images at the
 training size (random centre zoom, colour jitter, greyscale, blur), ground-truth
@@ -218,14 +220,42 @@ class SynthClips:
                          "ClipConfig.flow_range or max_gap")
 
 
-class FolderClips:
-    """Clips from TUM-layout folders (see the module docstring); depth PNGs at scale 5000.
+def _tum_sequence(folder: Path, max_dt: float) -> dict:
+    """A TUM-layout folder's frames with depth and a pose within ``max_dt`` seconds."""
+    t_rgb, rgb = read_tum_listing(folder / "rgb.txt")
+    t_d, dep = read_tum_listing(folder / "depth.txt")
+    t_gt, c2w = read_tum(folder / "groundtruth.txt")
+    calib = parse_intrinsics(file=folder / "intrinsics.txt")
+    if calib.distortion is not None:
+        raise InputError(f"{folder}/intrinsics.txt has distortion coefficients; training takes "
+                         f"undistorted images (fx fy cx cy only)")
+    d_order, g_order = np.argsort(t_d), np.argsort(t_gt)
+    di = nearest_timestamps(t_d[d_order], t_rgb, max_dt)
+    gi = nearest_timestamps(t_gt[g_order], t_rgb, max_dt)
+    keep = np.nonzero((di >= 0) & (gi >= 0))[0]
+    masks = folder / "masks"
+    return {"rgb": [rgb[r] for r in keep], "depth": [dep[d_order[d]] for d in di[keep]],
+            "c2w": c2w[g_order[gi[keep]]], "intrinsics": calib.intrinsics, "depth_scale": 5000.0,
+            "masks": [masks / rgb[r].name for r in keep] if masks.is_dir() else None}
 
-    Frames are the rgb.txt entries with a depth map and a ground-truth pose within
-    ``max_dt`` seconds. A folder is chosen uniformly per clip.
+
+def _posed_rgbd_sequence(folder: Path) -> dict:
+    """A folder in the hololens-000 layout (depth in millimetres, no masks)."""
+    from ..synth.composite import posed_rgbd_listing
+
+    rgb, depth, c2w, intrinsics = posed_rgbd_listing(folder)
+    return {"rgb": rgb, "depth": depth, "c2w": c2w, "intrinsics": intrinsics,
+            "depth_scale": 1000.0, "masks": None}
+
+
+class FolderClips:
+    """Clips from posed RGB-D folders: the TUM layout (see the module docstring; depth PNGs
+    at 5000 per metre, frames the rgb.txt entries with a depth map and a pose within
+    ``max_dt`` seconds), or the hololens-000 layout (``rgb/``, ``depth/`` in millimetres,
+    ``poses.txt`` camera-to-world, ``K.txt``). A folder is chosen uniformly per clip.
     """
 
-    DEPTH_SCALE = 5000.0
+    TUM_FILES = ("rgb.txt", "depth.txt", "groundtruth.txt", "intrinsics.txt")
 
     def __init__(self, folders: list[str | Path], config: ClipConfig | None = None,
                  max_dt: float = 0.02):
@@ -234,29 +264,24 @@ class FolderClips:
             raise InputError("FolderClips: no folders given")
         self.sequences = []
         for folder in map(Path, folders):
-            need = [folder / n for n in ("rgb.txt", "depth.txt", "groundtruth.txt", "intrinsics.txt")]
-            missing = [p.name for p in need if not p.is_file()]
-            if missing:
-                raise MissingInputError(f"{folder} is not a TUM-layout training folder: it lacks "
-                                        f"{', '.join(missing)}")
-            t_rgb, rgb = read_tum_listing(folder / "rgb.txt")
-            t_d, dep = read_tum_listing(folder / "depth.txt")
-            t_gt, c2w = read_tum(folder / "groundtruth.txt")
-            calib = parse_intrinsics(file=folder / "intrinsics.txt")
-            if calib.distortion is not None:
-                raise InputError(f"{folder}/intrinsics.txt has distortion coefficients; training "
-                                 f"takes undistorted images (fx fy cx cy only)")
-            d_order, g_order = np.argsort(t_d), np.argsort(t_gt)
-            di = nearest_timestamps(t_d[d_order], t_rgb, max_dt)
-            gi = nearest_timestamps(t_gt[g_order], t_rgb, max_dt)
-            keep = np.nonzero((di >= 0) & (gi >= 0))[0]
-            if len(keep) < self.cfg.frames:
-                raise InputError(f"{folder}: {len(keep)} frames have depth and a pose, fewer than "
-                                 f"a clip's {self.cfg.frames}")
-            self.sequences.append({
-                "folder": folder, "rgb": [rgb[r] for r in keep],
-                "depth": [dep[d_order[d]] for d in di[keep]], "c2w": c2w[g_order[gi[keep]]],
-                "intrinsics": np.asarray(calib.intrinsics, dtype=np.float64), "masks": (folder / "masks").is_dir()})
+            if not folder.is_dir():
+                raise MissingInputError(f"training folder not found: {folder}")
+            if (folder / "rgb.txt").is_file():
+                missing = [n for n in self.TUM_FILES if not (folder / n).is_file()]
+                if missing:
+                    raise MissingInputError(f"{folder} is not a TUM-layout training folder: it "
+                                            f"lacks {', '.join(missing)}")
+                seq = _tum_sequence(folder, max_dt)
+            elif (folder / "poses.txt").is_file():
+                seq = _posed_rgbd_sequence(folder)
+            else:
+                raise MissingInputError(f"{folder} is no training folder: expected rgb.txt, "
+                                        f"depth.txt, groundtruth.txt, intrinsics.txt (TUM layout) "
+                                        f"or rgb/, depth/, poses.txt, K.txt")
+            if len(seq["rgb"]) < self.cfg.frames:
+                raise InputError(f"{folder}: {len(seq['rgb'])} frames have depth and a pose, "
+                                 f"fewer than a clip's {self.cfg.frames}")
+            self.sequences.append({"folder": folder, **seq})
 
     def __repr__(self) -> str:
         return f"FolderClips({[str(s['folder']) for s in self.sequences]})"
@@ -268,8 +293,8 @@ class FolderClips:
             raise InputError(f"cannot read {path}")
         return img
 
-    def _depth(self, path: Path) -> np.ndarray:
-        d = self._read(path, cv2.IMREAD_UNCHANGED).astype(np.float32) / self.DEPTH_SCALE
+    def _depth(self, path: Path, scale: float) -> np.ndarray:
+        d = self._read(path, cv2.IMREAD_UNCHANGED).astype(np.float32) / scale
         if not np.isfinite(d).all():
             raise InputError(f"{path}: depth holds NaN or inf")
         return d
@@ -278,7 +303,7 @@ class FolderClips:
         for _ in range(20):
             s = self.sequences[int(rng.integers(len(self.sequences)))]
             if "disps8" not in s:  # the walk looks at every frame: their 1/8 disparity, once
-                depth = [self._depth(p) for p in s["depth"]]
+                depth = [self._depth(p, s["depth_scale"]) for p in s["depth"]]
                 s["width"] = depth[0].shape[1]
                 s["disps8"] = torch.cat([disparity8(d[None]) for d in depth])
             scale = 512 / s["width"]
@@ -289,17 +314,17 @@ class FolderClips:
                 continue
             rgb = np.stack([self._read(s["rgb"][k], cv2.IMREAD_COLOR)[..., ::-1] for k in walk])
             dynamic = None
-            if s["masks"]:
+            if s["masks"] is not None:
                 per_frame = []
                 for k in walk:
-                    m = s["rgb"][k].parent.parent / "masks" / s["rgb"][k].name
+                    m = s["masks"][k]
                     per_frame.append(self._read(m, cv2.IMREAD_GRAYSCALE) > 127 if m.is_file()
                                      else np.zeros(rgb.shape[1:3], dtype=bool))
                 per_frame = np.stack(per_frame)
                 dynamic = np.repeat(per_frame[:, None], len(walk), axis=1)
-            depth = np.stack([self._depth(s["depth"][k]) for k in walk])
+            depth = np.stack([self._depth(s["depth"][k], s["depth_scale"]) for k in walk])
             return RawClip(np.ascontiguousarray(rgb), depth, s["c2w"][walk],
-                           s["intrinsics"], dynamic, has_masks=s["masks"])
+                           s["intrinsics"], dynamic, has_masks=s["masks"] is not None)
         raise InputError(f"{self!r}: no clip within the flow range in 20 tries; widen "
                          f"ClipConfig.flow_range or max_gap")
 
