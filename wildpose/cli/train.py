@@ -6,7 +6,7 @@ Examples::
     wp-train --stage static  --backbone MASt3R.pth --out runs/static --steps 200000
     wp-train --stage dynamic --backbone MASt3R.pth --init runs/static/wildpose.pth --out runs/dynamic
     wp-train --stage mask    --backbone MASt3R.pth --init runs/dynamic/wildpose.pth --out runs/mask
-    wp-train --stage static  --backbone MASt3R.pth --data seqA seqB --out runs/tum   # TUM-layout folders
+    wp-train --stage static  --backbone MASt3R.pth --data seqA seqB --out runs/real  # posed RGB-D folders
     wp-train ... --out runs/static --resume    # continue an interrupted run
     wp-train --stage static --backbone MASt3R.pth --out runs/s --workers 12 --val-clips 16
 
@@ -14,8 +14,10 @@ Clips are rendered on the fly by the synthetic generator unless ``--data`` names
 RGB-D folders: the TUM layout (rgb.txt, depth.txt, groundtruth.txt, intrinsics.txt,
 optional masks/: what ``wp-synth`` writes) or the hololens-000 one (rgb/, depth/ in mm,
 poses.txt, K.txt). Rendering a 384x512 clip takes seconds of a CPU core: give a GPU run
-``--workers`` (processes that render ahead; the same clips as without). The run folder keeps ``state.pt`` (for ``--resume``), ``log.jsonl``
-and ``wildpose.pth``, which ``wp-pose --frontend learned --weights`` loads.
+``--workers`` (processes that render ahead; the same clips as without).
+
+The run folder keeps ``state.pt`` (for ``--resume``), ``log.jsonl`` and ``wildpose.pth``,
+which ``wp-pose --frontend learned --weights`` loads.
 """
 
 from __future__ import annotations
