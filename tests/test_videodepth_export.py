@@ -101,9 +101,9 @@ def test_depth_exr_round_trip(tmp_path):
         read_depth_exr(tmp_path / "bad.exr")
 
 
-def test_mesh_formats_read_back(tmp_path):
+def test_mesh_formats_read_back(tmp_path, capfd):
     mesh = o3d.geometry.TriangleMesh.create_sphere(radius=0.5)
-    mesh.compute_vertex_normals()
+    mesh.compute_vertex_normals()  # computes the triangle normals too, which OBJ cannot hold
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.random.default_rng(0).random((len(mesh.vertices), 3)))
     for fmt in ("ply", "obj", "glb"):
         write_mesh(tmp_path / f"m.{fmt}", mesh)
@@ -111,6 +111,9 @@ def test_mesh_formats_read_back(tmp_path):
         assert len(back.triangles) == len(mesh.triangles), fmt
         assert np.allclose(back.get_axis_aligned_bounding_box().get_extent(), 1.0, atol=1e-3), fmt
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.glb", "m.obj", "m.ply"]
+    out = capfd.readouterr()
+    assert "can not include" not in out.out + out.err  # Open3D's OBJ complaint
+    assert mesh.has_triangle_normals()  # the caller's mesh is left as it was
 
 
 def test_colmap_model_reads_back_with_the_same_poses(tmp_path, clip):

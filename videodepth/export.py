@@ -184,8 +184,13 @@ def write_mesh(path: str | Path, mesh) -> None:
                 np.asarray(mesh.vertices), np.asarray(mesh.triangles),
                 np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None,
                 np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None))
-        elif not o3d.io.write_triangle_mesh(str(tmp), mesh, write_vertex_colors=True):
-            raise OSError(f"Open3D could not write {path}")
+        else:
+            if suffix == ".obj" and mesh.has_triangle_normals():
+                # OBJ has no per-face normals; Open3D would say so on stdout for every write.
+                mesh = o3d.geometry.TriangleMesh(mesh)
+                mesh.triangle_normals = o3d.utility.Vector3dVector()
+            if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_vertex_colors=True):
+                raise OSError(f"Open3D could not write {path}")
 
 
 def write_colmap_text(folder: str | Path, c2w: np.ndarray, intrinsics, size: tuple[int, int],
