@@ -232,6 +232,8 @@ def test_an_interrupted_run_resumes_exactly(tmp_path):
     assert saved["step"] == 2  # the two finished steps were kept
     with pytest.raises(OutputExistsError):
         train(net, bb, _Fixed(raw), tmp_path / "resumed", cfg, progress=False)
+    with open(tmp_path / "resumed" / "log.jsonl", "a") as f:  # logged, killed before saving
+        f.write(json.dumps({"step": 3, "loss": 1.0}) + "\n")
     _, net = _tiny(seed=9)  # other weights: resume must replace them (same frozen backbone)
     train(net, bb, _Fixed(raw), tmp_path / "resumed", cfg, resume=True, progress=False)
     for (k, a), b in zip(straight.state_dict().items(), net.state_dict().values()):
@@ -380,3 +382,23 @@ def test_folder_clips_on_real_posed_rgbd_warp_one_view_onto_another(shared_data)
     err_warp = (warped - small[0]).abs().mean(0)[inside].mean()
     err_none = (small[1] - small[0]).abs().mean(0)[inside].mean()
     assert float(err_warp) < 0.3 * float(err_none), (float(err_warp), float(err_none))
+
+
+def test_a_clip_with_a_non_finite_loss_is_left_out(tmp_path, caplog, monkeypatch):
+    import wildpose.train.trainer as trainer
+
+    real = trainer.clip_loss
+
+    def blown_up(*args):  # stands for a numerical blow-up somewhere in the unroll
+        loss, metrics = real(*args)
+        return loss * float("nan"), metrics
+
+    monkeypatch.setattr(trainer, "clip_loss", blown_up)
+    bb, net = _tiny()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    cfg = TrainConfig(stage="static", steps=1, batch=1, iters=2, clip=ClipConfig(size=SIZE, augment=False))
+    train(net, bb, _Fixed(_static_raw()), tmp_path / "run", cfg, progress=False)
+    line = json.loads((tmp_path / "run" / "log.jsonl").read_text().splitlines()[-1])
+    assert line["step"] == 1 and line["clips"] == 0
+    assert "non-finite loss" in caplog.text
+    assert all(torch.equal(v, before[k]) for k, v in net.state_dict().items())

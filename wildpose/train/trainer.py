@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -31,7 +33,7 @@ from ..ba import BAConfig
 from ..errors import InputError, OutputExistsError
 from ..frontend.learned import LearnedFrontendConfig, learned_frontend
 from ..nets import MASt3RBackbone, WildPoseConfig, WildPoseNet, save_checkpoint
-from ..io.atomic import atomic_open
+from ..io.atomic import atomic_open, atomic_write_text
 from ..runtime import progress_bar
 from .clips import ClipConfig, ClipFeed, make_clip
 from .losses import flow_loss, iteration_weights, mask_loss, pose_loss, residual_loss
@@ -171,6 +173,16 @@ def _set_trainable(net: WildPoseNet, trains: tuple[str, ...]) -> list[torch.nn.P
     return params
 
 
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop the log lines of steps after ``step`` (logged by a run killed before it saved
+    them), so that the resumed run's lines follow on without repeats."""
+    if path.is_file():
+        lines = [x for x in path.read_text().splitlines() if x.strip()]
+        keep = [x for x in lines if json.loads(x)["step"] <= step]
+        if len(keep) < len(lines):
+            atomic_write_text(path, "".join(x + "\n" for x in keep))
+
+
 def _schedule(optimizer, cfg: TrainConfig):
     """DROID-SLAM's one-cycle shape: linear warm-up over the first 1 % of the steps (at
     least one), then linear decay to zero at the last."""
@@ -222,6 +234,7 @@ def train(net: WildPoseNet, backbone: MASt3RBackbone, source, out: str | Path,
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
         step = saved["step"]
+        _truncate_log(out / "log.jsonl", step)
 
     def save():
         obj = {"net": net.state_dict(), "optimizer": optimizer.state_dict(),
@@ -243,6 +256,7 @@ def train(net: WildPoseNet, backbone: MASt3RBackbone, source, out: str | Path,
 
     bar = progress_bar(progress, cfg.steps, f"wp-train {cfg.stage}", unit="step")
     bar.update(step)
+    updating = False  # between the first parameter update of a step and its count
     try:
         with (out / "log.jsonl").open("a") as logf, \
                 ClipFeed(source, cfg.clip, cfg.seed, batch, cfg.workers) as feed:
@@ -251,33 +265,44 @@ def train(net: WildPoseNet, backbone: MASt3RBackbone, source, out: str | Path,
             while step < cfg.steps:
                 t0 = time.perf_counter()
                 optimizer.zero_grad(set_to_none=True)
-                total = 0.0
+                total, used = 0.0, 0
                 for clip in feed.clips(step):
-                    clip = clip.to(device)
-                    loss, metrics = clip_loss(operator, masker, clip, cfg)
-                    if not torch.isfinite(loss):
-                        raise FloatingPointError(f"step {step + 1}: the loss is {float(loss)}")
+                    loss, metrics = clip_loss(operator, masker, clip.to(device), cfg)
+                    if not torch.isfinite(loss):  # one bad clip must not end a long run
+                        log.warning("step %d: non-finite loss on a clip; it is left out", step + 1)
+                        continue
                     (loss / batch).backward()
                     total += float(loss.detach()) / batch
+                    used += 1
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad))
-                optimizer.step()
-                scheduler.step()
+                updating = True
+                if used and math.isfinite(grad_norm):
+                    optimizer.step()
+                    scheduler.step()
+                else:
+                    if used:
+                        log.warning("step %d: non-finite gradient; the step is skipped", step + 1)
+                    with warnings.catch_warnings():  # the schedule follows the step count
+                        warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step")
+                        scheduler.step()
                 step += 1
+                updating = False
                 metrics = {"step": step, "loss": total, "grad_norm": grad_norm,
-                           "lr": scheduler.get_last_lr()[0], **metrics,
+                           "lr": scheduler.get_last_lr()[0], "clips": used, **metrics,
                            "seconds": time.perf_counter() - t0}
                 logf.write(json.dumps(metrics) + "\n")
                 logf.flush()
-                bar.set_postfix(loss=f"{total:.3g}", rot=f"{metrics['rot_deg']:.2f}deg")
+                bar.set_postfix(loss=f"{total:.3g}", rot=f"{metrics.get('rot_deg', float('nan')):.2f}deg")
                 bar.update(1)
                 if step % cfg.save_every == 0 or step == cfg.steps:
                     save()
                     saved_step = step
                 if step % cfg.val_every == 0 or step == cfg.steps:
                     log_validation(logf)
-    except KeyboardInterrupt:
-        # The weights are those after `step` whole steps: keep them for resume.
-        if step > saved_step:
+    except BaseException:
+        # Ctrl-C, SIGTERM (a preempted job) or an error: keep the finished steps for resume,
+        # unless it struck while the parameters were being updated.
+        if step > saved_step and not updating:
             save()
         raise
     finally:
