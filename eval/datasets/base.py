@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from eval.metrics.trajectory import associate
-from eval.io import read_numeric_rows, read_tum_file
+from eval.io import read_tum_file
 from wildpose.errors import InputError, MissingInputError
 
 __all__ = ["Sequence", "MissingSequenceError", "attach_masks", "load_tum_layout",
