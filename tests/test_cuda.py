@@ -1,4 +1,4 @@
-"""The same code on a GPU: dense BA and the consistent-depth optimiser give the CPU's answer
+"""The same code on a GPU: dense BA, the consistent-depth optimiser and a training step give the CPU's answer
 on CUDA. Skipped without CUDA (CI has none); run by scripts/device_check.sh on a GPU."""
 
 import numpy as np
@@ -45,3 +45,26 @@ def test_consistent_depth_on_cuda_matches_cpu():
     # Float32 reductions differ in order between devices; Adam carries that along a little.
     rel = np.abs(depth["cuda"] / depth["cpu"] - 1)
     assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 2e-2
+
+
+def test_training_on_cuda_matches_cpu_and_runs(tmp_path):
+    from wildpose.frontend.learned import LearnedFrontendConfig, learned_frontend
+    from wildpose.nets import MASt3RBackbone, WildPoseConfig, WildPoseNet
+    from wildpose.train import ClipConfig, SynthClips, TrainConfig, clip_loss, prepare_clip, train
+
+    cc = ClipConfig(size=(64, 96), augment=False)
+    rng = np.random.default_rng(0)
+    clip = prepare_clip(SynthClips(cc).draw(rng), cc, rng)
+    cfg = TrainConfig(stage="static", steps=2, batch=1, iters=3, clip=cc)
+    torch.manual_seed(0)
+    wcfg = WildPoseConfig.tiny()
+    bb, net = MASt3RBackbone(wcfg.backbone), WildPoseNet(wcfg)
+    losses = {}
+    for dev in ("cpu", "cuda"):
+        op, mk = learned_frontend(bb, net, dev, LearnedFrontendConfig(amp=False, checkpoint=True))
+        loss, _ = clip_loss(op, mk, clip.to(dev), cfg)
+        losses[dev] = float(loss)
+    assert losses["cuda"] == pytest.approx(losses["cpu"], rel=1e-3)
+    # The trainer's own path (mixed precision on CUDA) runs and writes its files.
+    metrics = train(net, bb, SynthClips(cc), tmp_path / "run", cfg, device="cuda", progress=False)
+    assert np.isfinite(metrics["loss"]) and (tmp_path / "run" / "wildpose.pth").is_file()

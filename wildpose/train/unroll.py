@@ -40,23 +40,25 @@ class GraphConfig:
 
 
 def clip_graph(clip: Clip, config: GraphConfig | None = None) -> tuple[Tensor, Tensor]:
-    """Directed edges (ii, jj) [E] of the clip, both directions of every pair."""
+    """Directed edges (ii, jj) [E] of the clip, both directions of every pair, on the
+    clip's device."""
     cfg = config or GraphConfig()
     t = clip.poses.shape[0]
     pairs = [(i, j) for i in range(t) for j in range(i + 1, t)]
     near = [p for p in pairs if p[1] - p[0] <= cfg.radius]
     far = [p for p in pairs if p[1] - p[0] > cfg.radius]
     if far:
-        ii = torch.tensor([p[0] for p in far])
-        jj = torch.tensor([p[1] for p in far])
+        ii = torch.tensor([p[0] for p in far], device=clip.poses.device)
+        jj = torch.tensor([p[1] for p in far], device=clip.poses.device)
         dist = frame_distance(clip.poses, clip.disps, clip.intrinsics, ii, jj)
         for k in torch.argsort(dist).tolist():
             if 2 * len(near) >= cfg.max_edges or float(dist[k]) > cfg.thresh:
                 break
             near.append(far[k])
     near = near[:max(1, cfg.max_edges // 2)]
-    ii = torch.tensor([a for i, j in near for a in (i, j)])
-    jj = torch.tensor([b for i, j in near for b in (j, i)])
+    dev = clip.poses.device
+    ii = torch.tensor([a for i, j in near for a in (i, j)], device=dev)
+    jj = torch.tensor([b for i, j in near for b in (j, i)], device=dev)
     return ii, jj
 
 
