@@ -4,7 +4,8 @@
                                         [--segments 0:90 90:180 ...]
 
 Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
-kitti-06-first51 (driving); generator sequences with exact ground truth for the dynamic
+kitti-06-first51 (driving; the target's 51 frames and three sub-ranges, see
+``KITTI_RANGES``); generator sequences with exact ground truth for the dynamic
 metrics. Every number comes from the files wp-pose wrote.
 """
 
@@ -98,19 +99,32 @@ def _segment(text: str) -> str:
     return text
 
 
+KITTI_RANGES = ["4:51", "8:51", "0:43"]
+"""Sub-ranges of the 51 KITTI frames, tracked from scratch: how much of ``kitti_ate_m`` is the
+draw of one start (a few frames' shift moves it by 2-4x)."""
+
+
 def kitti(tmp: Path) -> dict:
     root = SHARED / "kitti-06-first51"
     # calib.txt: one 3x4 projection matrix per line (optionally "P0:"-labelled); P0 = left.
     first = (root / "calib.txt").read_text().splitlines()[0].split(":")[-1]
     P0 = np.array(first.split(), dtype=np.float64).reshape(3, 4)
     K = [P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2]]
-    out = tmp / "kitti"
-    elapsed = run_cli([str(root / "image_l"), "--intrinsics", *map(str, K), "--out", str(out)])
-    _, est = read_tum(out / "trajectory.tum")
     gt34 = np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)
     gt = np.tile(np.eye(4), (len(gt34), 1, 1))
     gt[:, :3] = gt34
-    return {"kitti_ate_m": ate(est, gt).rmse, "kitti_fps": len(gt) / elapsed}
+    res, by_range = {}, {}
+    for rng in ["0:51"] + KITTI_RANGES:
+        a, b = (int(v) for v in rng.split(":"))
+        out = tmp / f"kitti_{a}_{b}"
+        elapsed = run_cli([str(root / "image_l"), "--intrinsics", *map(str, K), "--start", str(a),
+                           "--end", str(b), "--out", str(out)])
+        _, est = read_tum(out / "trajectory.tum")
+        by_range[rng] = ate(est, gt[a:b]).rmse
+        if rng == "0:51":
+            res.update(kitti_ate_m=by_range[rng], kitti_fps=(b - a) / elapsed)
+    return {**res, "kitti_ate_m_by_range": by_range,
+            "kitti_ate_m_median_of_ranges": float(np.median(list(by_range.values())))}
 
 
 def synthetic(tmp: Path, name: str, cfg: SceneConfig, masks: bool) -> tuple[float, float | None]:

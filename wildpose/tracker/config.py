@@ -52,7 +52,8 @@ class TrackerConfig:
     nms: int = 1
     frontend_thresh: float = 32.0
     """Frame distance up to which a new keyframe gets proximity edges (the release's 16 in
-    the old half units; 24 measured better on KITTI, worse on hololens-000)."""
+    the old half units; 24 measured worse on hololens-000, and on KITTI within the spread
+    of start frames: median 0.76 against 1.02 m over four sub-ranges, BENCHMARKS.md)."""
     max_factors: int = 24
     """Maximum number of new directed edges per new keyframe."""
     max_age: int = 25
