@@ -58,8 +58,9 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
                     help="no loop-closure edges between revisited places")
     ap.add_argument("--frontend-thresh", type=positive_float, default=None, metavar="D",
                     help="frame distance (1/8-res px) up to which a new keyframe gets edges to "
-                         "older ones (default 32; on KITTI 24 and 32 are within each other's "
-                         "run-to-run spread, on handheld video 24 measured worse; BENCHMARKS.md)")
+                         "older ones (default 32; on KITTI 24 and 32 differ less than runs from "
+                         "different start frames do, on handheld video 24 measured worse; "
+                         "BENCHMARKS.md)")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing output folder of an earlier run")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
