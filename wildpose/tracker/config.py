@@ -102,4 +102,8 @@ class TrackerConfig:
     use_masks: bool = True
     """Multiply BA weights by the per-edge motion masks (off: the ablation baseline)."""
     frontend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=1, lm=1e-4, ep=0.1))
+    """The window BA's step. No robust kernel, here or in ``backend_ba``: Huber or Cauchy at
+    1 px improved the generated scenes (Cauchy: masked ATE 1.5-4.5x lower) but not
+    hololens-000, and made KITTI worse (median over four ranges 1.02 -> 1.10-1.72 m;
+    BENCHMARKS.md, thirteenth session)."""
     backend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=2, lm=1e-5, ep=1e-2))
