@@ -1,7 +1,7 @@
 """Pose-stage accuracy and speed through the wp-pose code path.
 
     python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic] [--rgbd] [--simulated-prior]
-                                        [--segments 0:90 90:180 ...]
+                                        [--segments 0:90 90:180 ...] [--oracle-flow 0 0.3]
 
 Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
 kitti-06-first51 (driving; the target's 51 frames and three sub-ranges, see
@@ -20,11 +20,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from eval.metrics.masks import mask_scores
 from eval.metrics.trajectory import ate
 from wildpose.cli.pose import main as wp_pose
-from wildpose.io import read_image, read_tum
+from wildpose.frontend.oracle import GroundTruthFlowOperator
+from wildpose.io import FileDepthPrior, open_source, parse_intrinsics, read_image, read_tum
+from wildpose.pipeline import PoseConfig, estimate_poses, working_preprocessor
 from wildpose.synth import SceneConfig, generate, write_tum
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -87,6 +90,33 @@ def hololens_segments(tmp: Path, segments: list[str]) -> dict:
         res[seg] = {"ate_m": ate(est, gt[a:b]).rmse, "fps": (b - a) / elapsed}
     return {"hololens_segments": res,
             "hololens_segments_mean_ate_m": float(np.mean([r["ate_m"] for r in res.values()]))}
+
+
+def hololens_oracle(noises: list[float]) -> dict:
+    """Full hololens through ``estimate_poses`` with the flow of the ground-truth poses and
+    sensor depth (:class:`GroundTruthFlowOperator`), at each persistent noise level (1/8-res
+    pixels): the error of everything but the flow, and the tracker's time without DIS."""
+    root = SHARED / "hololens-000"
+    gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
+    source = open_source(str(root / "rgb"))
+    calib = parse_intrinsics(file=root / "K.txt")
+    cfg = PoseConfig()
+    pre = working_preprocessor(cfg, calib, source)
+    sensor = FileDepthPrior(root / "depth", pre, source=source)
+    frames = [f.index for f in source]
+    depth = {f: sensor.depth(f, torch.zeros(0)) for f in frames}
+    by_noise = {}
+    for noise in noises:
+        op = GroundTruthFlowOperator.from_depth({f: gt[f] for f in frames}, depth, pre.intrinsics,
+                                                noise_px=noise)
+        t = time.perf_counter()
+        result, _ = estimate_poses(source, calib, cfg, operator=op, progress=False)
+        elapsed = time.perf_counter() - t
+        kf = result.keyframe_positions
+        by_noise[str(noise)] = {"ate_m": ate(result.c2w, gt).rmse, "kf_ate_m": ate(result.c2w[kf], gt[kf]).rmse,
+                                "s": elapsed, "keyframes": int(len(kf)),
+                                "loop_closures": result.counts["loop_closures"]}
+    return {"hololens_oracle_flow": by_noise}
 
 
 def _segment(text: str) -> str:
@@ -158,6 +188,9 @@ def main() -> int:
     ap.add_argument("--segments", type=_segment, nargs="+", default=[], metavar="A:B",
                     help="also track these hololens frame ranges from scratch (e.g. 0:90 90:180 "
                          "180:270 270:373)")
+    ap.add_argument("--oracle-flow", type=float, nargs="+", default=[], metavar="NOISE",
+                    help="also track hololens with the ground truth's flow plus persistent noise "
+                         "of these sizes (1/8-res pixels, e.g. 0 0.3): everything but the flow")
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 5])
     args = ap.parse_args()
     out: dict = {}
@@ -167,6 +200,8 @@ def main() -> int:
             out.update(hololens(tmp, ["sensor"] * args.rgbd + ["simulated"] * args.simulated_prior))
             if args.segments:
                 out.update(hololens_segments(tmp, args.segments))
+            if args.oracle_flow:
+                out.update(hololens_oracle(args.oracle_flow))
             out.update(kitti(tmp))
         if not args.skip_synthetic:
             ratios, ious, penalties = [], [], []

@@ -252,3 +252,25 @@ def test_edges_linearised_in_chunks_give_the_same_step_and_gradients(monkeypatch
     assert len(solver._chunks(30, hw)) == 5
     for a, b in zip(whole, step()):
         assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_damping_scale_scales_eta_and_speeds_up_weakly_observed_disparities():
+    pb = make_problem(8, 24, seed=3)
+    p0, d0 = pb.perturbed(seed=13)
+    w = torch.ones_like(pb.targets)
+    # Damping strong against the data term (weight_scale 1e-3), as for far points.
+    eta = torch.full_like(pb.disps, 1e-2)
+
+    def solve(cfg, eta, iters=3):
+        p, d = p0, d0
+        for _ in range(iters):
+            p, d = bundle_adjust(p, d, pb.intrinsics, pb.targets, w, eta, pb.ii, pb.jj, t0=2, config=cfg)
+        return p, d
+
+    scaled = BAConfig(iterations=1, lm=1e-8, ep=1e-8, damping_scale=0.01)
+    p_s, d_s = solve(scaled, eta)
+    p_e, d_e = solve(EXACT, eta * 0.01)
+    assert torch.equal(p_s, p_e) and torch.equal(d_s, d_e)
+    _, d_damped = solve(EXACT, eta)
+    err = lambda d: float(((d - pb.disps) / pb.disps).abs().median())  # noqa: E731
+    assert err(d_s) < 0.2 * err(d_damped), f"{err(d_s)} vs {err(d_damped)}"

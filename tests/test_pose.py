@@ -128,21 +128,25 @@ def test_bad_intrinsics_are_refused(tmp_path, capsys, intrinsics, message):
     assert not (tmp_path / "o").exists()
 
 
-def test_frontend_thresh_option_reaches_the_tracker(tmp_path, capsys):
+@pytest.mark.parametrize("flag,field", [
+    ("--frontend-thresh", lambda cfg: cfg.tracker.frontend_thresh),
+    ("--backend-damping", lambda cfg: cfg.tracker.backend_ba.damping_scale),
+])
+def test_tracker_options_reach_the_tracker(tmp_path, capsys, flag, field):
     import argparse
 
     from wildpose.cli.pose import add_input_arguments, pose_config
 
     ap = argparse.ArgumentParser()
     add_input_arguments(ap)
-    assert pose_config(ap.parse_args(["v.mp4", "--frontend-thresh", "24"])).tracker.frontend_thresh == 24.0
-    assert pose_config(ap.parse_args(["v.mp4"])).tracker.frontend_thresh == PoseConfig().tracker.frontend_thresh
+    assert field(pose_config(ap.parse_args(["v.mp4", flag, "0.25"]))) == 0.25
+    assert field(pose_config(ap.parse_args(["v.mp4"]))) == field(PoseConfig())
     seq = generate(SceneConfig(height=96, width=128, frames=3, motion="linear", dynamic=0, seed=0))
     write_tum(seq, tmp_path / "scene", video=False)
     with pytest.raises(SystemExit) as exit_:  # argparse refuses it before any work
         wp_pose([str(tmp_path / "scene"), "--intrinsics", *map(str, seq.intrinsics),
-                 "--frontend-thresh", "0", "--out", str(tmp_path / "o")])
-    assert exit_.value.code == 2 and "--frontend-thresh" in capsys.readouterr().err
+                 flag, "0", "--out", str(tmp_path / "o")])
+    assert exit_.value.code == 2 and flag in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 

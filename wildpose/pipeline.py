@@ -97,15 +97,20 @@ def _as_source(frames, timestamps) -> FrameSource:
 
 def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig | None = None,
                    depth_prior: str | Path | DepthPrior | None = None, depth_scale: float | None = None,
-                   progress: bool = True) -> tuple[TrackResult, Preprocessor]:
-    """Run the tracker over ``source`` (two passes: tracking, then the filler)."""
+                   progress: bool = True, operator: UpdateOperator | None = None
+                   ) -> tuple[TrackResult, Preprocessor]:
+    """Run the tracker over ``source`` (two passes: tracking, then the filler).
+
+    ``operator`` replaces the configured frontend's update operator (its masker stays),
+    e.g. :class:`~wildpose.frontend.oracle.GroundTruthFlowOperator` for a diagnostic."""
     cfg = config or PoseConfig()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     source.check_min_frames(2)
     pre = working_preprocessor(cfg, calib, source)
     depth_prior = _as_depth_prior(depth_prior, depth_scale, pre, source)
-    operator, masker = _frontend(cfg)
+    configured, masker = _frontend(cfg)
+    operator = operator or configured
     tracker = Tracker(pre.intrinsics, pre.working_size, operator, masker, depth_prior, cfg.tracker)
     bar = progress_bar(progress, len(source), "tracking", unit="frame")
     for frame in source:

@@ -42,6 +42,10 @@ class BAConfig:
     weight_scale: float = 1e-3
     """Factor on the edge weights (DROID's 0.001), which sets their balance against eta,
     ep and the prior."""
+    damping_scale: float = 1.0
+    """Factor on the per-pixel disparity damping ``eta`` that the caller passes. Smaller
+    lets weakly observed disparities (far points, short baselines) move further per step;
+    eta also holds them near where they were, so it trades convergence for stability."""
     prior_weight: float = 0.05
     """alpha of the disparity-prior term (metric depth prior: 0.05)."""
     min_disp: float = 1e-3
@@ -133,6 +137,8 @@ def bundle_adjust(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Ten
     ii, jj = ii.long(), jj.long()
     if prior is not None and prior_mask is None:
         prior_mask = prior > 0
+    if cfg.damping_scale != 1.0:
+        eta = eta * cfg.damping_scale
     order, groups = _edge_groups(ii, poses.shape[0])
     ii, jj, targets, weights = ii[order], jj[order], targets[order], weights[order]
     for _ in range(cfg.iterations):

@@ -61,6 +61,11 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
                          "older ones (default 32; on KITTI 24 and 32 differ less than runs from "
                          "different start frames do, on handheld video 24 measured worse; "
                          "BENCHMARKS.md)")
+    ap.add_argument("--backend-damping", type=positive_float, default=None, metavar="F",
+                    help="factor on the disparity damping in the global BAs (default 1). 0.1 "
+                         "measured better on driving video (KITTI 06, median over four start and "
+                         "end frames 1.02 -> 0.36 m) and worse on handheld indoor video and on "
+                         "the generated dynamic scenes' masks; BENCHMARKS.md")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing output folder of an earlier run")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -74,6 +79,8 @@ def pose_config(args) -> PoseConfig:
     cfg.tracker.loop_closure = not args.no_loop_closure
     if args.frontend_thresh is not None:
         cfg.tracker.frontend_thresh = args.frontend_thresh
+    if args.backend_damping is not None:
+        cfg.tracker.backend_ba.damping_scale = args.backend_damping
     return cfg
 
 

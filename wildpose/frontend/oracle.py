@@ -1,0 +1,102 @@
+"""An update operator that knows the answer: the flow of ground-truth poses and depth.
+
+With it the tracker's error is everything but the flow's: keyframe selection, the frame
+graph, BA, loop edges and the filler. Persistent per-edge noise of a chosen size then
+shows how good an operator's flow must be for a given trajectory error. It is a
+diagnostic (``scripts/bench_pose.py --oracle-flow``) and a test fixture, not a frontend
+for users: it needs the ground truth it would estimate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..geometry.lie import se3_from_matrix, se3_inv
+from ..geometry.projective import projective_transform
+from ..tracker.tracker import intrinsics_eighth, prior_disparity
+from .base import EdgeUpdate, Features, UpdateOperator
+
+__all__ = ["GroundTruthFlowOperator"]
+
+
+class GroundTruthFlowOperator(UpdateOperator):
+    """Targets where the ground-truth geometry puts each 1/8-res cell of frame i in frame j.
+
+    Args:
+        c2w: {input frame index: [4, 4] camera-to-world} ground-truth poses (any scale).
+        disparity: {input frame index: [h, w]} ground-truth 1/8-res disparity in the same
+            scale (0 where unknown; e.g. :func:`wildpose.tracker.tracker.prior_disparity`
+            of sensor depth).
+        intrinsics: [4] (fx, fy, cx, cy) at 1/8 of the working resolution.
+        noise_px: standard deviation of Gaussian noise added to each target coordinate, in
+            1/8-res pixels. It is drawn once per (i, j) pair, as an operator's error persists
+            from one refinement to the next rather than averaging out.
+        seed: of that noise.
+        damping: the constant disparity damping eta (DISConfig's default).
+
+    Confidence is 1 where frame i's disparity is known and its point lands inside frame j
+    in front of the camera, else 0.
+    """
+
+    def __init__(self, c2w: dict[int, np.ndarray], disparity: dict[int, Tensor], intrinsics: Tensor,
+                 noise_px: float = 0.0, seed: int = 0, damping: float = 1e-3):
+        if noise_px < 0:
+            raise ValueError(f"noise_px must be non-negative, got {noise_px}")
+        missing = sorted(set(c2w) ^ set(disparity))
+        if missing:
+            raise ValueError(f"frames with a pose but no disparity, or the reverse: {missing[:5]}")
+        order = sorted(c2w)
+        self.frames = {f: k for k, f in enumerate(order)}
+        mats = torch.from_numpy(np.stack([np.asarray(c2w[f], dtype=np.float64) for f in order]))
+        self.w2c = se3_inv(se3_from_matrix(mats)).float()  # [F, 7]
+        self.disps = torch.stack([disparity[f].float() for f in order])  # [F, h, w]
+        self.intrinsics = intrinsics.float()
+        self.noise_px, self.seed, self.damping = float(noise_px), int(seed), float(damping)
+
+    @classmethod
+    def from_depth(cls, c2w: dict[int, np.ndarray], depth: dict[int, Tensor], intrinsics,
+                   **kwargs) -> "GroundTruthFlowOperator":
+        """From working-resolution depth maps [H, W] (metres, 0 = unknown) and working
+        intrinsics (fx, fy, cx, cy), reduced to the tracker's 1/8-res disparity and
+        intrinsics the way it reduces a depth prior."""
+        disparity = {f: prior_disparity(d.float(), d.shape[0] // 8, d.shape[1] // 8)
+                     for f, d in depth.items()}
+        k8 = intrinsics_eighth(torch.as_tensor(intrinsics, dtype=torch.float32))
+        return cls(c2w, disparity, k8, **kwargs)
+
+    def _rows(self, frames: Features) -> Tensor:
+        try:
+            return torch.tensor([self.frames[int(f)] for f in frames["frame_index"].tolist()],
+                                dtype=torch.long)
+        except KeyError as err:
+            raise KeyError(f"no ground truth for input frame {err.args[0]}") from None
+
+    def encode(self, image: Tensor) -> Features:
+        return {}
+
+    def init_edges(self, frames_i: Features, frames_j: Features) -> Features:
+        h, w = self.disps.shape[1:]
+        noise = torch.zeros(len(frames_i["frame_index"]), h, w, 2)
+        if self.noise_px > 0:
+            pairs = zip(frames_i["frame_index"].tolist(), frames_j["frame_index"].tolist())
+            for e, (fi, fj) in enumerate(pairs):
+                gen = torch.Generator().manual_seed(hash((self.seed, fi, fj)) & 0x7FFFFFFF)
+                noise[e] = self.noise_px * torch.randn(h, w, 2, generator=gen)
+        return {"noise": noise}
+
+    def update(self, frames_i: Features, frames_j: Features, state: Features, coords: Tensor,
+               valid: Tensor) -> tuple[EdgeUpdate, Features]:
+        ri, rj = self._rows(frames_i), self._rows(frames_j)
+        proj = projective_transform(self.w2c, self.disps, self.intrinsics, ri, rj)
+        h, w = self.disps.shape[1:]
+        u, v = proj.coords.unbind(-1)
+        seen = (proj.valid & (self.disps[ri] > 0) & (u > -0.5) & (u < w - 0.5)
+                & (v > -0.5) & (v < h - 0.5))
+        dev, dt = coords.device, coords.dtype
+        target = proj.coords + state["noise"]
+        weight = seen[..., None].expand(-1, -1, -1, 2).float()
+        upd = EdgeUpdate(target=target.to(dev, dt), weight=weight.to(dev, dt),
+                         damping=torch.full(coords.shape[:3], self.damping, device=dev, dtype=dt))
+        return upd, state
