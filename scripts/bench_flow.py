@@ -1,13 +1,16 @@
 """Flow accuracy of the weight-free update operator against the truth, on real video.
 
-    python scripts/bench_flow.py [--frames 120:200] [--gaps 1 2 4] [--init-noise 0.7]
+    python scripts/bench_flow.py [--frames 120:200] [--gaps 1 2 4] [--init-noise 0.7 5]
                                  [--set fb_sigma=2.0 ...] [--json]
 
 hololens-000's HoloLens poses and sensor depth give every 1/8-res cell its true target
 (:class:`~wildpose.frontend.oracle.GroundTruthFlowOperator`). For each pair (i, i + gap),
 both ways, the operator starts from the truth plus a smooth random field of
 ``--init-noise`` cells RMS (the current geometry that the BA offers it) and its targets are
-scored against the truth:
+scored against the truth. Each start size is a separate report: 0.7 cells is a converging
+BA's geometry, 5 cells a new keyframe's or a warm-up's, which the coarse levels of a flow
+method have to recover (a locally normalised image was the best candidate ever measured at
+0.7 and failed at 5; BENCHMARKS.md, sixteenth session). Each report gives
 
 - the median endpoint error and the share of cells more than 1 cell off, on sharp pairs and
   on blurred ones (either frame's variance of the Laplacian under 0.6 of the sequence's
@@ -164,27 +167,32 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=_frames, default=(120, 200), help="START:END of hololens-000")
     ap.add_argument("--gaps", type=int, nargs="+", default=[1, 2, 4], help="frame gaps of the pairs")
-    ap.add_argument("--init-noise", type=float, default=0.7, help="RMS of the start's error (cells)")
+    ap.add_argument("--init-noise", type=float, nargs="+", default=[0.7, 5.0],
+                    help="RMS of the start's error (cells); one report per value")
     ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="DISConfig fields")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
-    res = run(args.frames, args.gaps, args.init_noise, _dis_config(args.set), args.seed)
+    if any(n < 0 for n in args.init_noise):
+        raise SystemExit(f"bench_flow: --init-noise must be non-negative, got {args.init_noise}")
+    dis = _dis_config(args.set)
+    reports = [run(args.frames, args.gaps, noise, dis, args.seed) for noise in args.init_noise]
     if args.json:
-        print(json.dumps(res))
+        print(json.dumps(reports))  # one report per --init-noise value
         return 0
-    print(f"hololens-000 {args.frames[0]}:{args.frames[1]}, gaps {args.gaps}, start {args.init_noise} cells RMS off")
-    for kind in ("sharp", "blurred"):
-        if kind not in res:
-            continue
-        r = res[kind]
-        op, st, cf = r["operator"], r["start"], r["confidence"]
-        print(f"{kind}: {r['pairs']} pairs; error median {op['median_cells']:.3f} cells, "
-              f"{op['share_over_1']:.3f} over 1 (start: {st['median_cells']:.3f}, {st['share_over_1']:.3f}); "
-              f"confidence AUC {cf['auc']:.3f}, its share on cells over 1: {cf['confidence_share_on_cells_over_1']:.3f}")
-        for b in cf["bins"]:
-            print(f"   confidence {b['confidence'][0]:.2f}-{b['confidence'][1]:.2f}: {b['share_of_cells']:.2f} of cells, "
-                  f"median error {b['median_cells']:.2f}, {b['share_over_1']:.2f} over 1")
+    for noise, res in zip(args.init_noise, reports):
+        print(f"hololens-000 {args.frames[0]}:{args.frames[1]}, gaps {args.gaps}, start {noise} cells RMS off")
+        for kind in ("sharp", "blurred"):
+            if kind not in res:
+                continue
+            r = res[kind]
+            op, st, cf = r["operator"], r["start"], r["confidence"]
+            print(f"{kind}: {r['pairs']} pairs; error median {op['median_cells']:.3f} cells, "
+                  f"{op['share_over_1']:.3f} over 1 (start: {st['median_cells']:.3f}, {st['share_over_1']:.3f}); "
+                  f"confidence AUC {cf['auc']:.3f}, its share on cells over 1: {cf['confidence_share_on_cells_over_1']:.3f}")
+            for b in cf["bins"]:
+                print(f"   confidence {b['confidence'][0]:.2f}-{b['confidence'][1]:.2f}: {b['share_of_cells']:.2f} of cells, "
+                      f"median error {b['median_cells']:.2f}, {b['share_over_1']:.2f} over 1")
     return 0
 
 

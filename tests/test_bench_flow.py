@@ -35,3 +35,14 @@ def test_dis_improves_on_its_start_and_its_confidence_ranks_the_error(shared_dat
     assert sharp["confidence"]["auc"] > 0.75
     shares = [b["share_of_cells"] for b in sharp["confidence"]["bins"]]
     assert abs(sum(shares) - 1) < 1e-6
+
+
+def test_dis_recovers_a_start_five_cells_off(shared_data):
+    # A new keyframe's geometry can be this far off; DIS's coarse levels bring it back
+    # (0.31 cells median on frames 120-200). A candidate flow that only refines a near-true
+    # start (a locally normalised image did, BENCHMARKS.md) fails here.
+    if not (shared_data / "hololens-000").is_dir():
+        pytest.skip("hololens-000 not in the shared data")
+    sharp = _bench_flow().run((130, 142), [1, 2], 5.0, DISConfig())["sharp"]
+    assert sharp["start"]["median_cells"] > 3.0
+    assert sharp["operator"]["median_cells"] < 0.6
