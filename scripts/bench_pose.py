@@ -1,12 +1,17 @@
 """Pose-stage accuracy and speed through the wp-pose code path.
 
     python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic] [--rgbd] [--simulated-prior]
-                                        [--segments 0:90 90:180 ...] [--oracle-flow 0 0.3]
+                                        [--segments 0:90 90:180 ...] [--oracle-flow 0 0.3] [--draws 3]
 
 Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
 kitti-06-first51 (driving; the target's 51 frames and three sub-ranges, see
 ``KITTI_RANGES``); generator sequences with exact ground truth for the dynamic
 metrics. Every number comes from the files wp-pose wrote.
+
+``--draws N`` reruns the monocular hololens video and the KITTI ranges N - 1 more times
+with the focal lengths changed in their sixth significant digit (``DRAW_JITTER``), far below
+any calibration's accuracy. The tracker is chaotic, so one run is one draw: the spread of
+the draws says how far a difference between two runs can be read.
 """
 
 from __future__ import annotations
@@ -38,6 +43,32 @@ def run_cli(args: list[str]) -> float:
     if wp_pose(args + ["--quiet"]) != 0:
         raise RuntimeError(f"wp-pose failed: {args}")
     return time.perf_counter() - t
+
+
+DRAW_JITTER = 1e-6
+"""Relative change of fx and fy from one draw to the next (``--draws``)."""
+
+
+def jittered(intrinsics, draw: int) -> list[str]:
+    """``--intrinsics`` values (fx, fy, cx, cy) with the focal lengths scaled by
+    1 + draw * DRAW_JITTER; draw 0 is the calibration itself."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    f = 1.0 + draw * DRAW_JITTER
+    return [repr(fx * f), repr(fy * f), repr(cx), repr(cy)]
+
+
+def hololens_draws(tmp: Path, draws: int) -> list[float]:
+    """Full-trajectory ATE of monocular hololens for draws 1 .. draws - 1."""
+    root = SHARED / "hololens-000"
+    gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
+    intrinsics = parse_intrinsics(file=root / "K.txt").intrinsics
+    res = []
+    for draw in range(1, draws):
+        out = tmp / f"hololens_draw{draw}"
+        run_cli([str(root / "rgb"), "--intrinsics", *jittered(intrinsics, draw), "--out", str(out)])
+        _, est = read_tum(out / "trajectory.tum")
+        res.append(ate(est, gt).rmse)
+    return res
 
 
 def hololens(tmp: Path, priors: list[str]) -> dict:
@@ -134,7 +165,8 @@ KITTI_RANGES = ["4:51", "8:51", "0:43"]
 draw of one start (a few frames' shift moves it by 2-4x)."""
 
 
-def kitti(tmp: Path) -> dict:
+def kitti(tmp: Path, draw: int = 0) -> dict:
+    """ATE of the target's 51 frames and of ``KITTI_RANGES``; ``draw`` as :func:`jittered`."""
     root = SHARED / "kitti-06-first51"
     # calib.txt: one 3x4 projection matrix per line (optionally "P0:"-labelled); P0 = left.
     first = (root / "calib.txt").read_text().splitlines()[0].split(":")[-1]
@@ -146,8 +178,8 @@ def kitti(tmp: Path) -> dict:
     res, by_range = {}, {}
     for rng in ["0:51"] + KITTI_RANGES:
         a, b = (int(v) for v in rng.split(":"))
-        out = tmp / f"kitti_{a}_{b}"
-        elapsed = run_cli([str(root / "image_l"), "--intrinsics", *map(str, K), "--start", str(a),
+        out = tmp / f"kitti_{a}_{b}_draw{draw}"
+        elapsed = run_cli([str(root / "image_l"), "--intrinsics", *jittered(K, draw), "--start", str(a),
                            "--end", str(b), "--out", str(out)])
         _, est = read_tum(out / "trajectory.tum")
         by_range[rng] = ate(est, gt[a:b]).rmse
@@ -192,7 +224,12 @@ def main() -> int:
                     help="also track hololens with the ground truth's flow plus persistent noise "
                          "of these sizes (1/8-res pixels, e.g. 0 0.3): everything but the flow")
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 5])
+    ap.add_argument("--draws", type=int, default=1,
+                    help="run monocular hololens and the KITTI ranges this many times, the focal "
+                         "lengths changed in their sixth significant digit each time (default 1)")
     args = ap.parse_args()
+    if args.draws < 1:
+        ap.error(f"--draws must be at least 1, got {args.draws}")
     out: dict = {}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -203,6 +240,12 @@ def main() -> int:
             if args.oracle_flow:
                 out.update(hololens_oracle(args.oracle_flow))
             out.update(kitti(tmp))
+            if args.draws > 1:
+                holo = [out["hololens_ate_m"]] + hololens_draws(tmp, args.draws)
+                kit = [out] + [kitti(tmp, draw) for draw in range(1, args.draws)]
+                out.update(hololens_ate_m_draws=holo, hololens_ate_m_draws_median=float(np.median(holo)),
+                           kitti_ate_m_draws=[k["kitti_ate_m"] for k in kit],
+                           kitti_ate_m_median_of_ranges_draws=[k["kitti_ate_m_median_of_ranges"] for k in kit])
         if not args.skip_synthetic:
             ratios, ious, penalties = [], [], []
             for seed in args.seeds:
