@@ -159,7 +159,12 @@ def _dis_config(settings: list[str]) -> DISConfig:
         if name not in fields or not value:
             raise SystemExit(f"bench_flow: --set takes NAME=VALUE with NAME one of {sorted(fields)}, got {item!r}")
         kind = type(fields[name].default)
-        values[name] = kind(value)
+        if kind is bool:
+            if value.lower() not in ("1", "0", "true", "false"):
+                raise SystemExit(f"bench_flow: {name} takes 1/0/true/false, got {value!r}")
+            values[name] = value.lower() in ("1", "true")
+        else:
+            values[name] = kind(value)
     return DISConfig(**values)
 
 

@@ -1,24 +1,14 @@
 """scripts/bench_flow.py on real video: DIS against the true flow of hololens-000."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from script_loader import load_script
 from wildpose.frontend.classical import DISConfig
 
 
-def _bench_flow():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "bench_flow.py"
-    spec = importlib.util.spec_from_file_location("bench_flow", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_auc_counts_ties_half_and_orders():
-    bf = _bench_flow()
+    bf = load_script("bench_flow")
     assert bf.auc(np.array([0.9, 0.8, 0.1, 0.2]), np.array([True, True, False, False])) == 1.0
     assert bf.auc(np.array([0.1, 0.2, 0.9, 0.8]), np.array([True, True, False, False])) == 0.0
     assert bf.auc(np.array([0.5, 0.5]), np.array([True, False])) == 0.5
@@ -27,7 +17,7 @@ def test_auc_counts_ties_half_and_orders():
 def test_dis_improves_on_its_start_and_its_confidence_ranks_the_error(shared_data):
     if not (shared_data / "hololens-000").is_dir():
         pytest.skip("hololens-000 not in the shared data")
-    res = _bench_flow().run((130, 142), [1, 2], 0.7, DISConfig())
+    res = load_script("bench_flow").run((130, 142), [1, 2], 0.7, DISConfig())
     sharp = res["sharp"]
     # The start is 0.7 cells RMS off the truth; DIS brings the median cell well within it
     # (0.8 -> 0.3 cells on this sequence), and its confidence prefers the right cells.
@@ -43,6 +33,6 @@ def test_dis_recovers_a_start_five_cells_off(shared_data):
     # start (a locally normalised image did, BENCHMARKS.md) fails here.
     if not (shared_data / "hololens-000").is_dir():
         pytest.skip("hololens-000 not in the shared data")
-    sharp = _bench_flow().run((130, 142), [1, 2], 5.0, DISConfig())["sharp"]
+    sharp = load_script("bench_flow").run((130, 142), [1, 2], 5.0, DISConfig())["sharp"]
     assert sharp["start"]["median_cells"] > 3.0
     assert sharp["operator"]["median_cells"] < 0.6

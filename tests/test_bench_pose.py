@@ -1,20 +1,11 @@
 """scripts/bench_pose.py's draws: draw 0 is the calibration itself, later draws move only
 the focal lengths, in their sixth significant digit."""
 
-import importlib.util
-from pathlib import Path
-
-
-def _bench_pose():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "bench_pose.py"
-    spec = importlib.util.spec_from_file_location("bench_pose", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from script_loader import load_script
 
 
 def test_draw_zero_is_the_calibration_and_draws_move_only_the_focal_lengths():
-    bp = _bench_pose()
+    bp = load_script("bench_pose")
     k = [495.56775700934576, 495.4819626168224, 269.50289719626164, 169.19411214953271]
     assert [float(v) for v in bp.jittered(k, 0)] == k
     for draw in (1, 3):

@@ -315,3 +315,29 @@ def test_warmup_ends_where_a_fast_turn_leaves_its_corners(shared_data):
         else:
             assert "warmup_ended_by_corners" not in res.counts
     assert errors[60] < 0.15 and errors[0] > 2.5 * errors[60], errors
+
+
+def test_match_exposure_gives_the_second_image_the_first_ones_levels():
+    # Frame j sees frame i's content 16 px (8 px at DIS's half resolution) to the right, at
+    # 70 % of the exposure plus an offset. Through the true flow, the matched image has
+    # frame i's grey levels to 0.4 of a grey level on average; the raw one is 25 off.
+    from wildpose.frontend.classical import DISFlowOperator, match_exposure
+
+    g = torch.Generator().manual_seed(1)
+    tex = F.interpolate(torch.rand(1, 3, 40, 56, generator=g), size=(160, 224), mode="bicubic",
+                        align_corners=False).clamp(0, 1)[0]
+    img_i, img_j = tex[:, :, 16:208], 0.7 * tex[:, :, 0:192] + 0.05
+    op = DISFlowOperator()
+    src, dst = op.encode(img_i)["gray"].numpy(), op.encode(img_j)["gray"].numpy()
+    flow = np.zeros(src.shape + (2,), np.float32)
+    flow[..., 0] = 8.0
+    matched = match_exposure(src, dst, flow)
+    inner = (slice(4, -4), slice(4, -12))  # where x + 8 stays inside frame j
+    def through_flow(img):
+        return img[:, 8:].astype(np.float32)[inner[0], inner[1]]
+    ref = src[:, :-8].astype(np.float32)[inner[0], inner[1]]
+    assert np.abs(through_flow(dst) - ref).mean() > 20
+    assert np.abs(through_flow(matched) - ref).mean() < 1.5
+    # A start that maps almost nothing into frame j leaves it as it is.
+    far = flow + np.float32(1e4)
+    assert match_exposure(src, dst, far) is dst

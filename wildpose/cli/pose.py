@@ -66,6 +66,11 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
                          "measured better on driving video (KITTI 06, median over four start and "
                          "end frames 1.02 -> 0.36 m) and worse on handheld indoor video and on "
                          "the generated dynamic scenes' masks; BENCHMARKS.md")
+    ap.add_argument("--match-exposure", action="store_true",
+                    help="match each flow pair's exposure before DIS (classical frontend), for "
+                         "cameras whose exposure changes from frame to frame: measured better on "
+                         "handheld indoor video (hololens-000 segments, three draws) and worse on "
+                         "driving video (KITTI 06); BENCHMARKS.md")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing output folder of an earlier run")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -81,6 +86,7 @@ def pose_config(args) -> PoseConfig:
         cfg.tracker.frontend_thresh = args.frontend_thresh
     if args.backend_damping is not None:
         cfg.tracker.backend_ba.damping_scale = args.backend_damping
+    cfg.dis.match_exposure = args.match_exposure
     return cfg
 
 

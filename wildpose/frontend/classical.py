@@ -58,6 +58,14 @@ class DISConfig:
     workers: int = 2
     """Edges whose flows are computed concurrently (one DIS instance per thread; OpenCV
     releases the GIL, so two cores compute two pairs at once)."""
+    match_exposure: bool = False
+    """Give DIS each pair's second image at the first one's exposure (:func:`match_exposure`);
+    the confidence keeps the raw images. For cameras that change their exposure from frame
+    to frame: hololens-000's gains between consecutive frames are 0.82-1.18 (5th-95th
+    percentile), and matching them lowered its 8-segment mean ATE in each of three draws
+    (0.111 / 0.131 / 0.150 -> 0.098 / 0.095 / 0.096 m). Off by default because it cost
+    KITTI, whose exposure is constant: under forward motion the start's overlap is a poor
+    sample and the matched gain is 9-14 % off (BENCHMARKS.md, sixteenth session)."""
 
 
 def _gray(image: Tensor, factor: int) -> np.ndarray:
@@ -75,6 +83,26 @@ def dis_flow(dis, src: np.ndarray, dst: np.ndarray, init: np.ndarray | None) -> 
     if init is None:
         return dis.calc(src, dst, None)
     return dis.calc(src, dst, np.ascontiguousarray(init, dtype=np.float32))
+
+
+def match_exposure(src: np.ndarray, dst: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """``dst`` (uint8 [H, W]) with the gain and bias that give it ``src``'s mean and standard
+    deviation over the pixels of ``src`` that ``flow`` ([H, W, 2], src -> dst, in pixels)
+    maps into it; ``dst`` itself when that is under 5 % of the image.
+
+    Moments rather than a regression, because ``flow`` is the geometry's start, only roughly
+    aligned: a misaligned pair keeps its grey-level distribution but loses its correlation.
+    """
+    gx, gy = _pixel_maps(*src.shape)
+    warped = cv2.remap(dst.astype(np.float32), gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    seen = np.isfinite(warped)
+    if seen.sum() < 0.05 * seen.size:
+        return dst
+    a, b = src[seen].astype(np.float32), warped[seen]
+    gain = a.std() / max(b.std(), 1e-3)
+    bias = a.mean() - gain * b.mean()
+    return np.clip(gain * dst.astype(np.float32) + bias + 0.5, 0, 255).astype(np.uint8)
 
 
 @functools.lru_cache(maxsize=8)
@@ -192,8 +220,10 @@ class DISFlowOperator(UpdateOperator):
         def flows(pair):
             e, rev = pair
             src, dst = gray_i[e].numpy(), gray_j[e].numpy()
-            fwd = dis_flow(self._dis(), src, dst, dis_init(e))
-            bwd = dis_flow(self._dis(), dst, src, dis_init(rev) if rev is not None else -fwd)
+            init = dis_init(e)
+            seen = match_exposure(src, dst, init) if self.cfg.match_exposure else dst
+            fwd = dis_flow(self._dis(), src, seen, init)
+            bwd = dis_flow(self._dis(), seen, src, dis_init(rev) if rev is not None else -fwd)
             conf_rev = self._confidence(dst, src, bwd, fwd) if rev is not None else None
             return fwd, self._confidence(src, dst, fwd, bwd), bwd, conf_rev
 
