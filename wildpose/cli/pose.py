@@ -69,8 +69,9 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
     ap.add_argument("--match-exposure", action="store_true",
                     help="match each flow pair's exposure before DIS (classical frontend), for "
                          "cameras whose exposure changes from frame to frame: measured better on "
-                         "handheld indoor video (hololens-000 segments, three draws) and worse on "
-                         "driving video (KITTI 06); BENCHMARKS.md")
+                         "handheld indoor video (hololens-000 segments, three draws), worse on "
+                         "driving video (KITTI 06) and on the generated dynamic scenes' masks; "
+                         "BENCHMARKS.md")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing output folder of an earlier run")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")

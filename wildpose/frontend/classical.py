@@ -65,7 +65,8 @@ class DISConfig:
     percentile), and matching them lowered its 8-segment mean ATE in each of three draws
     (0.111 / 0.131 / 0.150 -> 0.098 / 0.095 / 0.096 m). Off by default because it cost
     KITTI, whose exposure is constant: under forward motion the start's overlap is a poor
-    sample and the matched gain is 9-14 % off (BENCHMARKS.md, sixteenth session)."""
+    sample and the matched gain is 9-14 % off. It also lowered the generated dynamic
+    scenes' mask IoU (0.61 -> 0.58; BENCHMARKS.md, sixteenth session)."""
 
 
 def _gray(image: Tensor, factor: int) -> np.ndarray:
