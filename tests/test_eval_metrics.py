@@ -6,8 +6,8 @@ from eval_fixtures import smooth_trajectory
 from scipy.spatial.transform import Rotation
 
 from eval.io import nearest_rotation, read_matrix_rows, read_tum, write_tum
-from eval.metrics import (DepthEvalConfig, associate, ate, ate_scale_normalised, depth_metrics, mask_scores,
-                          rpe, umeyama)
+from eval.metrics import (DepthEvalConfig, associate, ate, ate_scale_normalised, depth_metrics,
+                          drift_profile, mask_scores, rpe, umeyama)
 from wildpose.errors import InputError
 
 
@@ -140,6 +140,57 @@ def test_ate_and_rpe_agree_with_evo_on_real_trajectories(shared_data, name, rows
         m = evo_metrics.RPE(relation, delta=1, delta_unit=Unit.frames, all_pairs=False)
         m.process_data((ref, est))
         assert abs(value - m.get_statistic(evo_metrics.StatisticsType.rmse)) < 1e-6
+
+
+def test_drift_profile_finds_each_kind_of_error_in_its_window():
+    # The ground truth's steps, changed in three windows of 10 steps: translations twice as
+    # long (20-29), 1 degree more rotation each (40-49), translations turned 30 degrees
+    # (60-69); the whole then mapped by a similarity, which the profile must not see.
+    gt = smooth_trajectory(81, seed=3)
+    rel = np.linalg.inv(gt[:-1]) @ gt[1:]
+    turn_1 = Rotation.from_rotvec(np.radians(1.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    for k in range(20, 30):
+        rel[k, :3, 3] *= 2
+    for k in range(40, 50):
+        rel[k, :3, :3] = rel[k, :3, :3] @ turn_1
+    for k in range(60, 70):
+        t = rel[k, :3, 3]
+        axis = np.cross(t, [0.0, 0.0, 1.0])
+        rel[k, :3, 3] = Rotation.from_rotvec(np.radians(30) * axis / np.linalg.norm(axis)).apply(t)
+    pred = [gt[0]]
+    for r in rel:
+        pred.append(pred[-1] @ r)
+    pred = _perturb(np.array(pred), np.random.default_rng(1), 0.4, 0.0)
+    w = drift_profile(pred, gt, window=10)
+    assert [(x.first, x.last) for x in w] == [(a, a + 10) for a in range(0, 80, 10)]
+    ratio = np.array([x.length_ratio for x in w]) / w[0].length_ratio
+    np.testing.assert_allclose(ratio, [1, 1, 2, 1, 1, 1, 1, 1], rtol=1e-9)
+    rot = np.array([x.rot_err_mean_deg for x in w])
+    np.testing.assert_allclose(rot, [0, 0, 0, 0, 1, 0, 0, 0], atol=1e-5)
+    assert w[4].rot_err_max_deg == pytest.approx(1.0, abs=1e-5)
+    direction = np.array([x.direction_err_median_deg for x in w])
+    np.testing.assert_allclose(direction, [0, 0, 0, 0, 0, 0, 30, 0], atol=1e-5)
+    with pytest.raises(InputError, match="window"):
+        drift_profile(pred, gt, window=0)
+
+
+def test_pose_drift_script_reads_a_prediction_folder(tmp_path):
+    from script_loader import load_script
+
+    gt = smooth_trajectory(30, seed=2)
+    out = tmp_path / "run"
+    out.mkdir()
+    np.savez(out / "poses.npz", c2w=gt[5:25], timestamps=np.arange(20) / 30.0,
+             frame_indices=np.arange(5, 25))
+    gt_file = tmp_path / "poses.txt"
+    np.savetxt(gt_file, gt.reshape(-1, 16))
+    drift = load_script("pose_drift")
+    pred, matched, fi = drift.matched_poses(out, gt_file)
+    np.testing.assert_array_equal(fi, np.arange(5, 25))
+    np.testing.assert_allclose(matched, gt[5:25])
+    assert drift.main([str(out), str(gt_file), "--window", "5"]) == 0
+    np.savetxt(tmp_path / "bad.txt", np.ones((3, 5)))
+    assert drift.main([str(out), str(tmp_path / "bad.txt")]) == 2
 
 
 def test_depth_metrics_hand_computed():

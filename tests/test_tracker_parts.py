@@ -341,3 +341,25 @@ def test_match_exposure_gives_the_second_image_the_first_ones_levels():
     # A start that maps almost nothing into frame j leaves it as it is.
     far = flow + np.float32(1e4)
     assert match_exposure(src, dst, far) is dst
+
+
+def test_warmup_places_the_keyframes_past_its_geometry_by_corners(shared_data):
+    # From frame 45, hololens-000 turns 9 degrees a frame and reverses its sideways motion
+    # at the third keyframe: the corners' geometry places 3 of the 7 warm-up keyframes.
+    # Started from constant velocity, the other four took the warm-up into a basin with the
+    # translation 90 degrees off (0.34 m on 45-105). With the first of them still started
+    # so, and the later three placed one by one by the corners of the keyframe before, the
+    # segment stays at about 0.02 m.
+    from eval.metrics.trajectory import ate
+    from wildpose.io import open_source, parse_intrinsics
+    from wildpose.pipeline import PoseConfig, estimate_poses
+
+    root = shared_data / "hololens-000"
+    gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)[45:75]
+    cfg = PoseConfig()
+    cfg.tracker.loop_closure = False
+    res, _ = estimate_poses(open_source(str(root / "rgb"), start=45, end=75),
+                            parse_intrinsics(file=str(root / "K.txt")), cfg, progress=False)
+    assert res.counts["warmup_from_corners"] == 3
+    assert res.counts["warmup_placed_by_corners"] == 3
+    assert ate(res.c2w, gt).rmse < 0.05

@@ -2,11 +2,11 @@
 
 from eval.metrics.depth import DepthEvalConfig, DepthMetrics, align_depth, depth_metrics, valid_mask
 from eval.metrics.masks import MaskScores, mask_scores
-from eval.metrics.trajectory import (AteResult, RpeResult, align_trajectory, associate, ate,
-                                     ate_scale_normalised, rpe, umeyama)
+from eval.metrics.trajectory import (AteResult, DriftWindow, RpeResult, align_trajectory, associate,
+                                     ate, ate_scale_normalised, drift_profile, rpe, umeyama)
 
 __all__ = [
-    "AteResult", "DepthEvalConfig", "DepthMetrics", "MaskScores", "RpeResult", "align_depth",
-    "align_trajectory", "associate", "ate", "ate_scale_normalised", "depth_metrics", "mask_scores",
-    "rpe", "umeyama", "valid_mask",
+    "AteResult", "DepthEvalConfig", "DepthMetrics", "DriftWindow", "MaskScores", "RpeResult",
+    "align_depth", "align_trajectory", "associate", "ate", "ate_scale_normalised", "depth_metrics",
+    "drift_profile", "mask_scores", "rpe", "umeyama", "valid_mask",
 ]

@@ -19,11 +19,13 @@ from wildpose.errors import InputError
 __all__ = [
     "Alignment",
     "AteResult",
+    "DriftWindow",
     "RpeResult",
     "associate",
     "align_trajectory",
     "ate",
     "ate_scale_normalised",
+    "drift_profile",
     "rpe",
     "umeyama",
 ]
@@ -212,3 +214,63 @@ def rpe(pred_c2w: np.ndarray, gt_c2w: np.ndarray, delta: int = 1, alignment: Ali
     cos = np.clip((np.trace(e[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     re = np.degrees(np.arccos(cos))
     return RpeResult(float(np.sqrt((te ** 2).mean())), float(np.sqrt((re ** 2).mean())), te, re)
+
+
+@dataclass
+class DriftWindow:
+    """How a trajectory goes wrong over poses ``first..last`` (positions in the matched list).
+
+    Attributes:
+        length_ratio: predicted path length (after the whole trajectory's Sim(3) scale)
+            over the true one: 1 where the local scale is right, its changes from window to
+            window are the scale drift.
+        rot_err_mean_deg, rot_err_max_deg: relative-rotation error of the steps (RPE over
+            consecutive poses, rotation part).
+        direction_err_median_deg: median angle between the predicted and the true step
+            translation in the first camera's frame (steps shorter than ``min_step`` in the
+            ground truth are left out; NaN when all are).
+    """
+
+    first: int
+    last: int
+    length_ratio: float
+    rot_err_mean_deg: float
+    rot_err_max_deg: float
+    direction_err_median_deg: float
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles [N] between the rows of a and b [N, 3]."""
+    cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def drift_profile(pred_c2w: np.ndarray, gt_c2w: np.ndarray, window: int = 10,
+                  min_step: float = 1e-3) -> list[DriftWindow]:
+    """Local scale, rotation and direction errors of consecutive ``window``-step windows.
+
+    ATE after one alignment mixes where a trajectory went wrong with how; this says which
+    windows lose the scale (``length_ratio``), the rotation or the direction of travel, e.g.
+    a warm-up in the wrong basin (direction 90 degrees off from its start) against scale
+    drift at a blurred turn (ratio steps from one window to the next).
+    """
+    pred_c2w, gt_c2w = _check_pair(pred_c2w, gt_c2w)
+    if window < 1 or len(pred_c2w) < 2:
+        raise InputError(f"drift_profile: need window >= 1 and 2+ poses, got window={window} and "
+                         f"{len(pred_c2w)} poses")
+    pred = align_trajectory(pred_c2w, gt_c2w, "sim3")[0]
+    rel_p = np.linalg.inv(pred[:-1]) @ pred[1:]
+    rel_q = np.linalg.inv(gt_c2w[:-1]) @ gt_c2w[1:]
+    e = np.linalg.inv(rel_q) @ rel_p
+    rot = np.degrees(np.arccos(np.clip((np.trace(e[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    len_p = np.linalg.norm(rel_p[:, :3, 3], axis=1)
+    len_q = np.linalg.norm(rel_q[:, :3, 3], axis=1)
+    direction = np.where(len_q >= min_step, _angle_deg(rel_p[:, :3, 3], rel_q[:, :3, 3]), np.nan)
+    out = []
+    for a in range(0, len(rel_p), window):
+        b = min(a + window, len(rel_p))
+        d = direction[a:b][np.isfinite(direction[a:b])]
+        out.append(DriftWindow(a, b, float(len_p[a:b].sum() / max(len_q[a:b].sum(), 1e-300)),
+                               float(rot[a:b].mean()), float(rot[a:b].max()),
+                               float(np.median(d)) if len(d) else float("nan")))
+    return out

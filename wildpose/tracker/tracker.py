@@ -66,6 +66,13 @@ def constant_velocity(pose_a: Tensor, pose_b: Tensor, frame_a: int, frame_b: int
     return se3_mul(se3_exp(step), pose_b)
 
 
+def _relative_pose(R: np.ndarray, t: np.ndarray) -> Tensor:
+    """SE3 [7] (float64) of the motion ``x_b = R x_a + t`` that the corner placement returns."""
+    M = torch.eye(4, dtype=torch.float64)
+    M[:3, :3], M[:3, 3] = torch.from_numpy(R), torch.from_numpy(t)
+    return se3_from_matrix(M)
+
+
 def _to_tensor_image(image: np.ndarray) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255
 
@@ -226,10 +233,7 @@ class Tracker:
             key = "placed_by_corners" if rel is not None else "placed_by_motion_model"
             self.counts[key] = self.counts.get(key, 0) + 1
             if rel is not None:
-                M = torch.eye(4, dtype=torch.float64)
-                M[:3, :3] = torch.from_numpy(rel[0])
-                M[:3, 3] = torch.from_numpy(rel[1])
-                return se3_mul(se3_from_matrix(M).to(store.poses.dtype), store.poses[-1])
+                return se3_mul(_relative_pose(*rel).to(store.poses.dtype), store.poses[-1])
         if len(store) < 2:
             return store.poses[-1]
         f = store.frame_index
@@ -274,7 +278,19 @@ class Tracker:
     def _start_from_corners(self):
         """Start the warm-up from two-view geometry of tracked corners where they determine
         it: BA from constant-velocity poses and constant disparities can settle in a wrong
-        basin when moving objects cover much of the view."""
+        basin when moving objects cover much of the view.
+
+        The first keyframe past the views the geometry places (those the first one's
+        corners still reach) starts from constant velocity; later ones are placed one by
+        one by the corners of the keyframe before, lifted at its constant starting
+        disparity (constant velocity where that fails). Constant velocity over several
+        keyframes is no start: hololens-000 from frame 45 (3 keyframes placed, 4
+        extrapolated, the sideways motion reversing at the third) settled with the
+        translation 90 degrees off, 0.34 m ATE on frames 45-105, and 0.019 m so placed.
+        Over one keyframe it is the better start: placed by corners at a constant
+        disparity, KITTI 06 from frame 4 went 1.6 -> 4.8-9.7 m and hololens 135-195 0.19 ->
+        0.50-0.77 m (BENCHMARKS.md, seventeenth session).
+        """
         chain, self._warmup_chain = self._warmup_chain, None
         if self.locator is None or chain is None or len(chain.views) != len(self.store):
             return
@@ -290,9 +306,16 @@ class Tracker:
         disps = store.disps.clone()
         disps[:m] = torch.from_numpy(geo.disparity).to(disps.dtype)[:, None, None]
         f = store.frame_index
-        for k in range(m, len(store)):  # beyond the corners' reach: constant velocity
-            poses[k] = constant_velocity(poses[k - 2], poses[k - 1], f[k - 2], f[k - 1], f[k])
+        for k in range(m, len(store)):
             disps[k] = disps[k - 1]
+            rel = None if k == m else self.locator.locate(chain.views[k - 1], disps[k - 1].numpy(),
+                                                          chain.views[k])
+            if rel is None:
+                poses[k] = constant_velocity(poses[k - 2], poses[k - 1], f[k - 2], f[k - 1], f[k])
+            else:
+                poses[k] = se3_mul(_relative_pose(*rel).to(poses.dtype), poses[k - 1])
+                self.counts["warmup_placed_by_corners"] = self.counts.get(
+                    "warmup_placed_by_corners", 0) + 1
         store.poses, store.disps = poses, disps
         self.counts["warmup_from_corners"] = m
 
@@ -492,9 +515,7 @@ class Tracker:
                 with self._timer("relocate"):
                     rel = self.locator.relocate(kp_j, store.disps[j].numpy(), kp_i)
             if rel is not None:
-                M = torch.eye(4, dtype=torch.float64)
-                M[:3, :3], M[:3, 3] = torch.from_numpy(rel[0]), torch.from_numpy(rel[1])
-                placed = se3_mul(se3_from_matrix(M).to(poses.dtype), poses[j])
+                placed = se3_mul(_relative_pose(*rel).to(poses.dtype), poses[j])
                 poses = poses.index_copy(0, torch.tensor([i]), placed[None])
                 self.counts["loop_relocated"] = self.counts.get("loop_relocated", 0) + 1
             proj = projective_transform(poses, store.disps, self.K8, torch.tensor([i, j]),
