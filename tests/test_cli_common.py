@@ -12,6 +12,10 @@ from wildpose.io import OutputFolder
 
 @pytest.mark.parametrize("signum,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_while_writing_leaves_the_old_output(tmp_path, capsys, signum, code):
+    if signal.getsignal(signum) is signal.SIG_IGN:
+        # A job started in the background of a non-interactive shell (or under nohup)
+        # ignores SIGINT, and the commands rightly keep it so.
+        pytest.skip(f"{signal.Signals(signum).name} is ignored in this process")
     out = tmp_path / "out"
     out.mkdir()
     (out / "run.json").write_text("old")
