@@ -1,5 +1,7 @@
 """Trajectory, depth and mask metrics: hand-computed cases and evo on real trajectories."""
 
+import json
+
 import numpy as np
 import pytest
 from eval_fixtures import smooth_trajectory
@@ -191,6 +193,60 @@ def test_pose_drift_script_reads_a_prediction_folder(tmp_path):
     assert drift.main([str(out), str(gt_file), "--window", "5"]) == 0
     np.savetxt(tmp_path / "bad.txt", np.ones((3, 5)))
     assert drift.main([str(out), str(tmp_path / "bad.txt")]) == 2
+
+
+def test_pose_drift_script_reports_the_keyframes_depth_scale(tmp_path, capsys):
+    from script_loader import load_script
+
+    gt = smooth_trajectory(30, seed=2)
+    out = tmp_path / "run"
+    out.mkdir()
+    # The prediction is the truth at twice its size, so its Sim(3) scale is 1/2; its
+    # keyframes (input frames 5, 10, 15, 20) see the true depth at 2x, 2x, 3x and 3x: the map's
+    # depth stepped up by half between the second and third.
+    pred = gt[5:25].copy()
+    pred[:, :3, 3] *= 2
+    np.savez(out / "poses.npz", c2w=pred, timestamps=np.arange(20) / 30.0,
+             frame_indices=np.arange(5, 25))
+    depth_dir = tmp_path / "depth"
+    depth_dir.mkdir()
+    rng = np.random.default_rng(0)
+    true = [1 + 2 * rng.random((12, 16)) for _ in range(30)]
+    for f, d in enumerate(true):
+        np.save(depth_dir / f"{f:04d}.npy", d.astype(np.float32))
+    factor = [2.0, 2.0, 3.0, 3.0]
+    disps = np.stack([1 / (c * true[f]) for c, f in zip(factor, (5, 10, 15, 20))])
+    np.savez(out / "keyframes.npz", disps=disps.astype(np.float32),
+             keyframe_indices=np.array([0, 5, 10, 15]))
+    gt_file = tmp_path / "poses.txt"
+    np.savetxt(gt_file, gt.reshape(-1, 16))
+    drift = load_script("pose_drift")
+    assert drift.main([str(out), str(gt_file), "--window", "5", "--depth", str(depth_dir), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["windows"]
+    # Windows 5-10, 10-15, 15-20, 20-24: the second holds keyframes 10 and 15.
+    scales = [r["depth_scale"] for r in rows]
+    np.testing.assert_allclose(scales, [1.0, 1.25, 1.5, 1.5], rtol=1e-5)
+    # Too few depth files for the keyframes: a clear error.
+    for f in range(16, 30):
+        (depth_dir / f"{f:04d}.npy").unlink()
+    assert drift.main([str(out), str(gt_file), "--depth", str(depth_dir)]) == 2
+    assert "reach input frame 20" in capsys.readouterr().err
+
+
+def test_keyframe_depth_scale_is_the_ratio_of_median_depths():
+    from eval.metrics import keyframe_depth_scale
+
+    rng = np.random.default_rng(1)
+    true = [1 + 4 * rng.random((40, 60)) for _ in range(3)]
+    true[2][:] = 0  # no valid truth
+    coarse = [t[::8, ::8] for t in true]  # a different grid: medians, not pixels, are compared
+    disps = np.stack([1 / (0.5 * coarse[0]), 1 / (0.8 * coarse[1]), np.ones((5, 8))])
+    got = keyframe_depth_scale(disps, true)
+    want = [0.5 * np.median(coarse[0]) / np.median(true[0]), 0.8 * np.median(coarse[1]) / np.median(true[1])]
+    np.testing.assert_allclose(got[:2], want, rtol=1e-12)
+    assert np.isnan(got[2])
+    with pytest.raises(InputError, match="2 true depth maps"):
+        keyframe_depth_scale(disps, true[:2])
 
 
 def test_depth_metrics_hand_computed():

@@ -23,7 +23,8 @@ import numpy as np
 
 from wildpose.errors import InputError
 
-__all__ = ["DepthAlignment", "DepthEvalConfig", "DepthMetrics", "align_depth", "apply_depth_alignment", "depth_metrics", "valid_mask"]
+__all__ = ["DepthAlignment", "DepthEvalConfig", "DepthMetrics", "align_depth", "apply_depth_alignment", "depth_metrics",
+           "keyframe_depth_scale", "valid_mask"]
 
 DepthAlignment = Literal["median_scale_shift", "lstsq_disparity", "scale", "none"]
 _MODES = ("median_scale_shift", "lstsq_disparity", "scale", "none")
@@ -189,3 +190,25 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, config: DepthEvalConfig | No
         scale=scale,
         shift=shift,
     )
+
+
+def keyframe_depth_scale(disps: np.ndarray, true_depths) -> np.ndarray:
+    """Scale [K] of each keyframe's depth map against the truth: the median depth of its map
+    (1 / disparity, ``disps`` [K, h, w]) over the median of its true depth map's valid (> 0)
+    pixels (``true_depths``: K arrays [H, W], metres); NaN where either has none.
+
+    Medians over each whole view, so the two maps need not share a grid (1/8-res cells of a
+    working crop against input pixels). Constant over the keyframes is a map of one scale;
+    a step is scale drift in the map's depth itself, which the trajectory then follows.
+    """
+    disps = np.asarray(disps, dtype=np.float64)
+    if disps.ndim != 3 or len(disps) != len(true_depths):
+        raise InputError(f"keyframe_depth_scale: {list(disps.shape)} disparity maps for "
+                         f"{len(true_depths)} true depth maps")
+    out = np.full(len(disps), np.nan)
+    for k, (d, t) in enumerate(zip(disps, true_depths)):
+        d, t = d[np.isfinite(d) & (d > 0)], np.asarray(t, dtype=np.float64)
+        t = t[np.isfinite(t) & (t > 0)]
+        if d.size and t.size:
+            out[k] = np.median(1.0 / d) / np.median(t)
+    return out
