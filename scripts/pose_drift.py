@@ -15,8 +15,8 @@ next is scale drift; a direction 60-110 degrees off over many steps is a solutio
 wrong basin (hololens-000 tracked from frame 45 before the warm-up deferred the keyframes
 its corners do not place; BENCHMARKS.md, seventeenth session).
 
-With ``--depth DIR`` (true depth maps, one file per input frame in sorted order: .png in
-``--depth-units`` per metre, default 1000, or .npy / .npz in metres) it adds the depth
+With ``--depth DIR`` (true depth maps, one file per input frame in sorted order, in
+``--depth-units`` per metre: by default 1000 for .png, 1 for .npy / .npz) it adds the depth
 scale of the window's keyframes (:func:`eval.metrics.depth.keyframe_depth_scale`, times
 the trajectory's Sim(3) scale): 1 where their depth maps agree with the aligned
 trajectory. A window whose length ratio and depth scale step together has a map whose
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="true depth maps, one per input frame (sorted): adds the keyframes' "
                          "depth scale")
     ap.add_argument("--depth-units", type=float, default=None, metavar="N",
-                    help="stored depth units per metre of .png files (default 1000)")
+                    help="stored depth units per metre (default: 1000 for .png, 1 for .npy / .npz)")
     args = ap.parse_args(argv)
     try:
         pred, gt, fi = matched_poses(args.out_dir, args.gt_file)
