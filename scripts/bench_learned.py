@@ -25,6 +25,7 @@ from wildpose.frontend.learned import (LearnedFrontendConfig, build_learned_fron
                                        learned_frontend)
 from wildpose.geometry import pixel_grid
 from wildpose.nets import MASt3RBackbone, WildPoseConfig, WildPoseNet
+from wildpose.runtime import resolve_device, synchronize
 
 
 def _parse(argv=None):
@@ -45,16 +46,12 @@ def _parse(argv=None):
     return p.parse_args(argv)
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
 
 def _timed(device, fn):
-    _sync(device)
+    synchronize(device)
     t = time.perf_counter()
     out = fn()
-    _sync(device)
+    synchronize(device)
     return out, (time.perf_counter() - t) * 1000.0
 
 
@@ -62,8 +59,7 @@ def main(argv=None) -> dict:
     args = _parse(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
-                          else ("cpu" if args.device == "auto" else args.device))
+    device = resolve_device(args.device)
     cfg = LearnedFrontendConfig(amp=not args.no_amp, corr=args.corr)
     torch.manual_seed(0)
     if args.weights and args.backbone:

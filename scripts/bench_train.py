@@ -30,6 +30,7 @@ import torch
 
 from wildpose.frontend.learned import LearnedFrontendConfig, learned_frontend
 from wildpose.nets import MASt3RBackbone, WildPoseConfig, WildPoseNet
+from wildpose.runtime import resolve_device, synchronize
 from wildpose.train import STAGES, ClipConfig, SynthClips, TrainConfig, clip_loss, prepare_clip, train
 
 
@@ -53,17 +54,12 @@ def _parse(argv=None):
     return p.parse_args(argv)
 
 
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
 
 def main(argv=None) -> int:
     args = _parse(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
-                          else ("cpu" if args.device == "auto" else args.device))
+    device = resolve_device(args.device)
     torch.manual_seed(0)
     wcfg = WildPoseConfig.tiny() if args.tiny else WildPoseConfig()
     backbone, net = MASt3RBackbone(wcfg.backbone), WildPoseNet(wcfg)
@@ -93,14 +89,14 @@ def main(argv=None) -> int:
         torch.cuda.reset_peak_memory_stats(device)
     times = []
     for k, clip in enumerate(clips):
-        _sync(device)
+        synchronize(device)
         t = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)
         loss, _ = clip_loss(operator, masker, clip, cfg)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad)
         optimizer.step()
-        _sync(device)
+        synchronize(device)
         if k:  # the first step warms up allocators and kernels
             times.append(time.perf_counter() - t)
     if device.type == "cuda":

@@ -232,3 +232,15 @@ def test_devices_this_machine_lacks_are_refused_up_front():
     else:
         with pytest.raises(InputError, match="CUDA device"):
             check_device(f"cuda:{torch.cuda.device_count()}")
+
+
+def test_auto_device_is_cuda_only_where_the_machine_has_it():
+    import torch
+
+    from wildpose.errors import InputError
+    from wildpose.runtime import resolve_device
+
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(InputError, match="only cpu, cuda and mps"):
+        resolve_device("meta")

@@ -55,6 +55,24 @@ def check_device(name: str) -> str:
     return name
 
 
+def resolve_device(name: str):
+    """The torch device for a ``--device`` value: ``auto`` is CUDA where this machine has
+    it, else the CPU; any other name goes through :func:`check_device`."""
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(check_device(name))
+
+
+def synchronize(device) -> None:
+    """Wait for the device's queued work (a no-op off CUDA), so that a timer measures it."""
+    import torch
+
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def progress_bar(enabled: bool, total: int, desc: str, unit: str = "it"):
     """The toolkit's progress bar: tqdm on stderr, off when ``enabled`` is False."""
     from tqdm import tqdm
