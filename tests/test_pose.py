@@ -40,6 +40,7 @@ def test_static_scene_is_tracked_accurately():
     res, _ = run(seq)
     assert res.c2w.shape == (48, 4, 4)
     assert len(res.keyframe_positions) >= 5
+    assert res.blurred_runs == [] and res.counts["blurred_frames"] == 0
     err = ate(res.c2w, seq.c2w).rmse
     assert err < 0.01 * extent(seq.c2w), f"ATE {err} on a {extent(seq.c2w)} trajectory"
 
@@ -91,6 +92,7 @@ def test_wp_pose_command_writes_the_output_folder(tmp_path):
     assert wp_pose(quoted + ["--overwrite"]) == 0
     info = json.loads((out / "run.json").read_text())
     assert info["depth_prior"] is None and "opencv" in info["versions"]
+    assert info["blurred_frames"] == [] and info["counts"]["blurred_frames"] == 0
     assert Path(info["input"]["path"]).is_absolute() and "--overwrite" in info["command_line"]
     umask = os.umask(0)
     os.umask(umask)

@@ -21,7 +21,7 @@ from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, Residual
 from .io import (Calibration, FileDepthPrior, FrameSource, OutputFolder, PoseResult, Preprocessor,
                  frames_from_arrays, open_source, write_pose_outputs)
 from .io.config import config_from_mapping
-from .runtime import check_device, progress_bar
+from .runtime import check_device, logs_above_bars, progress_bar
 from .tracker.config import TrackerConfig
 from .tracker.tracker import Tracker, TrackResult
 
@@ -112,6 +112,12 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
     configured, masker = _frontend(cfg)
     operator = operator or configured
     tracker = Tracker(pre.intrinsics, pre.working_size, operator, masker, depth_prior, cfg.tracker)
+    with logs_above_bars():
+        return _track(tracker, source, pre, progress), pre
+
+
+def _track(tracker: Tracker, source, pre, progress: bool) -> TrackResult:
+    """The tracking pass over ``source``, then the filler's pass, each with its bar."""
     bar = progress_bar(progress, len(source), "tracking", unit="frame")
     for frame in source:
         with torch.no_grad():  # inference: the learned networks need no autograd graph
@@ -130,7 +136,7 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
         result = tracker.finish(again())
     bar.update(max(0, bar.total - bar.n))  # a static camera's filler reads no frame again
     bar.close()
-    return result, pre
+    return result
 
 
 def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,
@@ -185,6 +191,7 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
         "counts": {"frames": int(len(result.c2w)), "keyframes": int(len(result.keyframe_positions)),
                    "edges": int(len(result.edge_ii)), **result.counts},
         "fps": len(result.c2w) / max(elapsed, 1e-9),
+        "blurred_frames": result.blurred_runs,
     }
     pose = PoseResult(
         c2w=result.c2w, frame_indices=result.frame_indices, timestamps=result.timestamps,

@@ -73,6 +73,14 @@ def synchronize(device) -> None:
         torch.cuda.synchronize(device)
 
 
+def logs_above_bars():
+    """A context in which log records go to stderr above the progress bars instead of
+    through them (the root logger's console handlers, which the command-line tools set)."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    return logging_redirect_tqdm()
+
+
 def progress_bar(enabled: bool, total: int, desc: str, unit: str = "it"):
     """The toolkit's progress bar: tqdm on stderr, off when ``enabled`` is False."""
     from tqdm import tqdm

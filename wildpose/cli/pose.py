@@ -141,7 +141,8 @@ def print_summary(prog: str, out: Path, elapsed: float) -> None:
     info = json.loads((Path(out) / "run.json").read_text())
     c = info["counts"]
     print(f"{prog}: {_count(c['frames'], 'frame')}, {_count(c['keyframes'], 'keyframe')}, "
-          f"{_count(c.get('loop_closures', 0), 'loop closure')}, {elapsed:.1f} s "
+          f"{_count(c.get('loop_closures', 0), 'loop closure')}, "
+          f"{c.get('blurred_frames', 0)} blurred, {elapsed:.1f} s "
           f"({c['frames'] / max(elapsed, 1e-9):.1f} frames/s) -> {out}", file=sys.stderr)
 
 

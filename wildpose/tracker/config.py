@@ -99,6 +99,13 @@ class TrackerConfig:
     two_view: TwoViewConfig | None = field(default_factory=TwoViewConfig)
     """Place each new keyframe by corners tracked from the newest one (None: constant
     velocity only)."""
+    blur_ratio: float = 0.5
+    """A frame whose sharpness (variance of the Laplacian) is under this fraction of the
+    median of the ``blur_window`` frames around it counts as motion-blurred
+    (:mod:`~wildpose.tracker.blur`); the output names those stretches and warns when they
+    reach ``blur_warn_fraction`` of the video. It changes no pose."""
+    blur_window: int = 61
+    blur_warn_fraction: float = 0.05
     use_masks: bool = True
     """Multiply BA weights by the per-edge motion masks (off: the ablation baseline)."""
     frontend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=1, lm=1e-4, ep=0.1))

@@ -24,6 +24,7 @@ from ..geometry.projective import projective_transform
 from ..io.diskmaps import DiskMaps
 from .config import TrackerConfig
 from .edges import frame_distance, proximity_edges
+from .blur import blurred_frames, frame_runs, sharpness
 from .filler import fill_trajectory
 from .graph import FrameGraph
 from .keyframes import KeyframeStore
@@ -47,6 +48,8 @@ class TrackResult:
     edge_ii: np.ndarray  # [E] keyframe positions (0..K-1)
     edge_jj: np.ndarray
     edge_masks: np.ndarray  # [E, h, w]
+    sharpness: np.ndarray  # [N] variance of the Laplacian of each working image
+    blurred_runs: list  # [first, last] input frame indices of the motion-blurred stretches
     counts: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
 
@@ -133,6 +136,7 @@ class Tracker:
         self._warmup_chain = None  # the warm-up keyframes' corners (a CornerChain)
         self.initialized = False
         self.frames: list[tuple[int, float]] = []
+        self.sharpness: list[float] = []  # one per frame, as self.frames
         self.pair_state: dict[tuple[int, int], tuple[dict, dict]] = {}
         self.loop_pairs: set[tuple[int, int]] = set()  # input frame indices (i, j), both ways
         self.counts = {"keyframes_added": 0, "keyframes_removed": 0, "loop_edges": 0,
@@ -146,6 +150,7 @@ class Tracker:
     def track(self, frame_index: int, timestamp: float, image: np.ndarray) -> None:
         """Feed one working-resolution RGB frame [H, W, 3] uint8."""
         self.frames.append((int(frame_index), float(timestamp)))
+        self.sharpness.append(sharpness(image))
         with self._timer("motion_filter"):
             moved = self.filter.check(image)
         if not moved:
@@ -573,12 +578,30 @@ class Tracker:
         else:
             ii = jj = torch.zeros(0, dtype=torch.long)
             masks = torch.zeros(0, self.h, self.w)
+        blur = self._blur_report(order, fidx[order])
         return TrackResult(
             c2w=c2w_all[order], frame_indices=fidx[order], timestamps=ts[order],
             keyframe_positions=kf_pos, keyframe_disps=store.disps.numpy().copy(),
             static_prob=static_all.reordered(order), edge_ii=ii.numpy(), edge_jj=jj.numpy(),
             edge_masks=masks.numpy().astype(np.float16), counts=dict(self.counts),
-            timings=dict(self.timings))
+            timings=dict(self.timings), **blur)
+
+    def _blur_report(self, order: np.ndarray, frame_indices: np.ndarray) -> dict:
+        """Sharpness [N] and the blurred stretches, in input order, with a warning when
+        they make up a noticeable part of the video."""
+        sharp = np.asarray(self.sharpness, dtype=np.float64)[order]
+        flags = blurred_frames(sharp, self.cfg.blur_ratio, self.cfg.blur_window)
+        runs = frame_runs(flags, frame_indices)
+        self.counts["blurred_frames"] = int(flags.sum())
+        if len(flags) and flags.mean() >= self.cfg.blur_warn_fraction:
+            longest = sorted(sorted(runs, key=lambda r: r[0] - r[1])[:5])
+            shown = ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in longest)
+            log.warning("%d of %d frames are motion-blurred (sharpness under %.2g of the frames "
+                        "around them), in %d stretches that run.json lists; the longest: frames "
+                        "%s. The flow is least reliable there: expect the poses' scale to drift "
+                        "across them.", int(flags.sum()), len(flags), self.cfg.blur_ratio,
+                        len(runs), shown)
+        return {"sharpness": sharp.astype(np.float32), "blurred_runs": runs}
 
     class _Timer:
         def __init__(self, timings, name):
