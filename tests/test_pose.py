@@ -52,6 +52,7 @@ def test_motion_masks_remove_dynamic_outliers(dynamic_scene):
     e_masks = ate(with_masks.c2w, seq.c2w).rmse
     e_plain = ate(without.c2w, seq.c2w).rmse
     assert e_masks < 0.33 * e_plain, f"ATE with masks {e_masks}, without {e_plain}"
+    assert "global_ba_forward" not in with_masks.counts  # a handheld camera keeps the damping
     pred = np.stack([pre.to_input_resolution(p.astype(np.float32)) < 0.5 for p in with_masks.static_prob])
     iou = mask_scores(pred, seq.dynamic_mask).iou
     assert iou > 0.45, f"dynamic-mask IoU {iou}"
@@ -128,6 +129,18 @@ def test_bad_intrinsics_are_refused(tmp_path, capsys, intrinsics, message):
     assert code == 2
     assert message in capsys.readouterr().err.lower()
     assert not (tmp_path / "o").exists()
+
+
+def test_an_explicit_backend_damping_holds_whatever_the_motion():
+    import argparse
+
+    from wildpose.cli.pose import add_input_arguments, pose_config
+
+    ap = argparse.ArgumentParser()
+    add_input_arguments(ap)
+    assert pose_config(ap.parse_args(["v.mp4"])).tracker.forward_damping_scale == 0.1
+    cfg = pose_config(ap.parse_args(["v.mp4", "--backend-damping", "0.5"]))
+    assert cfg.tracker.backend_ba.damping_scale == 0.5 and cfg.tracker.forward_damping_scale is None
 
 
 @pytest.mark.parametrize("flag,field", [

@@ -62,10 +62,11 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
                          "different start frames do, on handheld video 24 measured worse; "
                          "BENCHMARKS.md)")
     ap.add_argument("--backend-damping", type=positive_float, default=None, metavar="F",
-                    help="factor on the disparity damping in the global BAs (default 1). 0.1 "
-                         "measured better on driving video (KITTI 06, median over four start and "
-                         "end frames 1.02 -> 0.36 m) and worse on handheld indoor video and on "
-                         "the generated dynamic scenes' masks; BENCHMARKS.md")
+                    help="factor on the disparity damping in the global BAs, for every video "
+                         "(default: 1, and 0.1 once the keyframes travel within 15 degrees of "
+                         "their optical axis, as a car's camera does: 0.1 measured better on "
+                         "KITTI 06 and worse on handheld video and on the generated dynamic "
+                         "scenes' masks; BENCHMARKS.md)")
     ap.add_argument("--match-exposure", action="store_true",
                     help="match each flow pair's exposure before DIS (classical frontend), for "
                          "cameras whose exposure changes from frame to frame: measured better on "
@@ -87,6 +88,7 @@ def pose_config(args) -> PoseConfig:
         cfg.tracker.frontend_thresh = args.frontend_thresh
     if args.backend_damping is not None:
         cfg.tracker.backend_ba.damping_scale = args.backend_damping
+        cfg.tracker.forward_damping_scale = None  # the user's factor, whatever the motion
     cfg.dis.match_exposure = args.match_exposure
     return cfg
 

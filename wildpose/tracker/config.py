@@ -114,3 +114,17 @@ class TrackerConfig:
     hololens-000, and made KITTI worse (median over four ranges 1.02 -> 1.10-1.72 m;
     BENCHMARKS.md, thirteenth session)."""
     backend_ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=2, lm=1e-5, ep=1e-2))
+    forward_max_angle: float = 15.0
+    """A camera whose keyframes travel within this many degrees of their optical axis (the
+    median over the keyframes so far, :func:`~wildpose.tracker.travel.travel_angle`) moves
+    forward, as a car's does. Measured on the ground truth, three frames apart: KITTI 06
+    1.2 degrees; hololens-000's walk 35-83 in each quarter (its head turns); the
+    generator's handheld paths 71."""
+    forward_damping_scale: float | None = 0.1
+    """Factor on ``backend_ba.damping_scale`` in the global BAs of a camera that moves
+    forward (None: never). Such a camera sees little parallax near its direction of
+    travel, and the damping holds those disparities, and the scale, where they started:
+    KITTI 06 frames 0:51 over nine draws, median ATE 0.60 -> 0.47 m (0.5 m or less in 2 ->
+    7 of them; BENCHMARKS.md, twentieth session). On handheld video the same factor is
+    worse (hololens-000 and the generated dynamic scenes' masks), and there the rule does
+    not fire."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -29,6 +29,7 @@ from .filler import fill_trajectory
 from .graph import FrameGraph
 from .keyframes import KeyframeStore
 from .motion_filter import MotionFilter
+from .travel import travel_angle
 from .two_view import KeyframeLocator
 
 log = logging.getLogger(__name__)
@@ -561,9 +562,25 @@ class Tracker:
             if with_loops:
                 pairs += [(pos[a], pos[b]) for a, b in self.loop_pairs if a in pos and b in pos]
             pairs += list(self._existing())
-            self.global_edges = self._optimise_pairs(pairs, iters, t0=1, ba=cfg.backend_ba,
+            self.global_edges = self._optimise_pairs(pairs, iters, t0=1, ba=self._backend_ba(),
                                                      use_prior=use_prior)
         self.counts["global_ba"] += 1
+
+    def _backend_ba(self) -> BAConfig:
+        """The global BAs' step: ``backend_ba``, with less disparity damping for a camera
+        that travels forward (``TrackerConfig.forward_damping_scale``)."""
+        cfg = self.cfg
+        if cfg.forward_damping_scale is None:
+            return cfg.backend_ba
+        angle = travel_angle(self.store.poses)
+        if angle is None or angle >= cfg.forward_max_angle:
+            return cfg.backend_ba
+        if "global_ba_forward" not in self.counts:
+            log.info("the camera travels along its optical axis (median %.1f degrees off): the "
+                     "global BAs use %g of the disparity damping", angle, cfg.forward_damping_scale)
+        self.counts["global_ba_forward"] = self.counts.get("global_ba_forward", 0) + 1
+        return replace(cfg.backend_ba,
+                       damping_scale=cfg.backend_ba.damping_scale * cfg.forward_damping_scale)
 
     # ------------------------------------------------------------------ output
     def _result(self, c2w_all, static_all) -> TrackResult:
