@@ -65,16 +65,13 @@ def test_kitti_is_tracked_as_forward_motion(shared_data):
     # KITTI 06's first 51 frames: every global BA runs at a tenth of the damping. Over nine
     # draws of the focal length that took the median ATE from 0.60 to 0.47 m (BENCHMARKS.md,
     # twentieth session); this draw gives 0.36 m (0.35 m before, a lucky draw).
+    from eval.datasets import kitti
     from eval.metrics.trajectory import ate
     from wildpose.io import Calibration, open_source
     from wildpose.pipeline import PoseConfig, estimate_poses
 
-    root = shared_data / "kitti-06-first51"
-    first = (root / "calib.txt").read_text().splitlines()[0].split(":")[-1]
-    P0 = np.array(first.split(), dtype=np.float64).reshape(3, 4)
-    gt = np.tile(np.eye(4), (51, 1, 1))
-    gt[:, :3] = np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)
-    calib = Calibration(np.array([P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2]]))
-    res, _ = estimate_poses(open_source(str(root / "image_l")), calib, PoseConfig(), progress=False)
+    seq = kitti.load(shared_data, "kitti-06-first51")
+    res, _ = estimate_poses(open_source(str(seq.frame_paths[0].parent)), Calibration(seq.intrinsics),
+                            PoseConfig(), progress=False)
     assert res.counts["global_ba_forward"] == res.counts["global_ba"] >= 2
-    assert ate(res.c2w, gt).rmse < 0.5
+    assert ate(res.c2w, seq.gt_c2w).rmse < 0.5
