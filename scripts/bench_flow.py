@@ -17,7 +17,17 @@ method have to recover (a locally normalised image was the best candidate ever m
   median), and the same for the start itself (what the operator adds to it);
 - the calibration of its confidence: error by confidence bin, the share of the confidence
   that sits on cells more than 1 cell off, and the AUC with which the confidence ranks the
-  cells within 1 cell above the others.
+  cells within 1 cell above the others;
+- the bias along the flow (:func:`flow_bias`): how much longer or shorter than the truth
+  the flows come out, plain and confidence-weighted. It is the structured error that the BA
+  turns into a wrong rotation or scale, where random error averages out.
+
+The truth itself is about 1 % long. Warped through the HoloLens poses and sensor depth,
+sharp pairs agree best with each other when fx and fy are 0.99 of ``K.txt``'s (mean
+photometric error 8.43 against 8.69 grey levels over the video, and 0.99 wins in each third
+of it; BENCHMARKS.md, twenty-first session). So a flow that matches the images shows a
+bias of about -0.9 % at ``--truth-focal-scale 1`` and near 0 at 0.99. The tracker is not
+held back by that 1 %: run with the scaled focal lengths, hololens-000 was no better.
 
 It measures the flow alone, which is what limits the tracker on this sequence
 (BENCHMARKS.md, fourteenth and fifteenth sessions), in a minute instead of a full run.
@@ -85,8 +95,22 @@ def calibration(conf: np.ndarray, err: np.ndarray) -> dict:
             "confidence_share_on_cells_over_1": float((conf * bad).sum() / max(conf.sum(), 1e-12))}
 
 
+def flow_bias(target: np.ndarray, truth: np.ndarray, grid: np.ndarray, weight: np.ndarray) -> float:
+    """Weighted mean error along the true flow, relative to the true flow's length:
+    ``sum w (target - truth) . u / sum w |flow|`` with ``flow = truth - grid`` and ``u`` its
+    direction (arrays [n, 2] of cells; ``weight`` [n]). Negative: flows come out short.
+
+    Unlike the endpoint error this is the structured part the BA cannot average away: a
+    constant -1 % shortens every rotation and translation it is fitted to (random error of
+    0.3 cells costs under a millimetre; BENCHMARKS.md, fourteenth session)."""
+    flow = truth - grid
+    length = np.sqrt((flow ** 2).sum(-1))
+    along = ((target - truth) * flow).sum(-1) / np.maximum(length, 1e-6)
+    return float((weight * along).sum() / max(float((weight * length).sum()), 1e-12))
+
+
 def run(frames: tuple[int, int], gaps: list[int], init_noise: float, dis: DISConfig,
-        seed: int = 0) -> dict:
+        seed: int = 0, truth_focal_scale: float = 1.0) -> dict:
     root = SHARED / "hololens-000"
     if not root.is_dir():
         raise SystemExit(f"bench_flow: {root} not found (the shared data is needed)")
@@ -97,8 +121,10 @@ def run(frames: tuple[int, int], gaps: list[int], init_noise: float, dis: DISCon
     sensor = FileDepthPrior(root / "depth", pre, source=source)
     images = {f.index: torch.from_numpy(pre(f.rgb)).permute(2, 0, 1).float() / 255 for f in source}
     index = sorted(images)
+    fx, fy, cx, cy = pre.intrinsics
     truth = GroundTruthFlowOperator.from_depth(
-        {f: gt[f] for f in index}, {f: sensor.depth(f, torch.zeros(0)) for f in index}, pre.intrinsics)
+        {f: gt[f] for f in index}, {f: sensor.depth(f, torch.zeros(0)) for f in index},
+        (fx * truth_focal_scale, fy * truth_focal_scale, cx, cy))
     operator = DISFlowOperator(dis)
     h, w = pre.working_size[0] // 8, pre.working_size[1] // 8
     store = KeyframeStore(h, w, intrinsics_eighth(torch.as_tensor(pre.intrinsics, dtype=torch.float32)))
@@ -128,16 +154,23 @@ def run(frames: tuple[int, int], gaps: list[int], init_noise: float, dis: DISCon
         for e, (i, j) in enumerate(batch):
             m = valid[e]
             kind = "blurred" if i in blurred or j in blurred else "sharp"
-            rows[kind].append((err[e][m].numpy(), err_start[e][m].numpy(), upd.weight[e, ..., 0][m].numpy()))
+            rows[kind].append((err[e][m].numpy(), err_start[e][m].numpy(), upd.weight[e, ..., 0][m].numpy(),
+                               upd.target[e][m].numpy(), start[e][m].numpy(), ref.target[e][m].numpy(),
+                               grid.expand(h, w, 2)[m].numpy()))
 
     out = {"frames": list(frames), "gaps": gaps, "init_noise_cells": init_noise,
+           "truth_focal_scale": truth_focal_scale,
            "dis": dataclasses.asdict(dis), "blurred_frames": sorted(blurred)}
     for kind, r in rows.items():
         if not r:
             continue
-        err, err_start, conf = (np.concatenate(x) for x in zip(*r))
-        out[kind] = {"pairs": len(r), "operator": error_summary(err), "start": error_summary(err_start),
-                     "confidence": calibration(conf, err)}
+        err, err_start, conf, target, begin, true, cells = (np.concatenate(x) for x in zip(*r))
+        ones = np.ones_like(conf)
+        out[kind] = {"pairs": len(r),
+                     "operator": {**error_summary(err), "flow_bias": flow_bias(target, true, cells, ones)},
+                     "start": {**error_summary(err_start), "flow_bias": flow_bias(begin, true, cells, ones)},
+                     "confidence": {**calibration(conf, err),
+                                    "flow_bias_weighted": flow_bias(target, true, cells, conf)}}
     return out
 
 
@@ -175,13 +208,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init-noise", type=float, nargs="+", default=[0.7, 5.0],
                     help="RMS of the start's error (cells); one report per value")
     ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="DISConfig fields")
+    ap.add_argument("--truth-focal-scale", type=float, default=1.0, metavar="S",
+                    help="score against the truth computed with fx, fy scaled by S (the ground "
+                         "truth explains the images best at about 0.99; see the module docstring)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     if any(n < 0 for n in args.init_noise):
         raise SystemExit(f"bench_flow: --init-noise must be non-negative, got {args.init_noise}")
+    if not 0.5 <= args.truth_focal_scale <= 2.0:
+        raise SystemExit(f"bench_flow: --truth-focal-scale must be within 0.5-2, got {args.truth_focal_scale}")
     dis = _dis_config(args.set)
-    reports = [run(args.frames, args.gaps, noise, dis, args.seed) for noise in args.init_noise]
+    reports = [run(args.frames, args.gaps, noise, dis, args.seed, args.truth_focal_scale)
+               for noise in args.init_noise]
     if args.json:
         print(json.dumps(reports))  # one report per --init-noise value
         return 0
@@ -194,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
             op, st, cf = r["operator"], r["start"], r["confidence"]
             print(f"{kind}: {r['pairs']} pairs; error median {op['median_cells']:.3f} cells, "
                   f"{op['share_over_1']:.3f} over 1 (start: {st['median_cells']:.3f}, {st['share_over_1']:.3f}); "
+                  f"bias along the flow {100 * op['flow_bias']:+.2f} % ({100 * cf['flow_bias_weighted']:+.2f} % "
+                  f"confidence-weighted; start {100 * st['flow_bias']:+.2f} %); "
                   f"confidence AUC {cf['auc']:.3f}, its share on cells over 1: {cf['confidence_share_on_cells_over_1']:.3f}")
             for b in cf["bins"]:
                 print(f"   confidence {b['confidence'][0]:.2f}-{b['confidence'][1]:.2f}: {b['share_of_cells']:.2f} of cells, "

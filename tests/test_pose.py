@@ -143,6 +143,21 @@ def test_an_explicit_backend_damping_holds_whatever_the_motion():
     assert cfg.tracker.backend_ba.damping_scale == 0.5 and cfg.tracker.forward_damping_scale is None
 
 
+def test_full_resolution_flow_keeps_the_forward_backward_scale_in_working_pixels():
+    import argparse
+
+    from wildpose.cli.pose import add_input_arguments, pose_config
+
+    ap = argparse.ArgumentParser()
+    add_input_arguments(ap)
+    half = pose_config(ap.parse_args(["v.mp4"])).dis
+    full = pose_config(ap.parse_args(["v.mp4", "--flow-resolution", "full", "--match-exposure"])).dis
+    assert (half.downsample, half.fb_sigma) == (2, 1.0)
+    # 1 px at half resolution is 2 px at full; the other settings carry over.
+    assert (full.downsample, full.fb_sigma, full.match_exposure) == (1, 2.0, True)
+    assert full.at_downsample(2) == PoseConfig().dis.__class__(match_exposure=True)
+
+
 @pytest.mark.parametrize("flag,field", [
     ("--frontend-thresh", lambda cfg: cfg.tracker.frontend_thresh),
     ("--backend-damping", lambda cfg: cfg.tracker.backend_ba.damping_scale),

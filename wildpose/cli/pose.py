@@ -73,6 +73,11 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
                          "handheld indoor video (hololens-000 segments, three draws), worse on "
                          "driving video (KITTI 06) and on the generated dynamic scenes' masks; "
                          "BENCHMARKS.md")
+    ap.add_argument("--flow-resolution", choices=["half", "full"], default="half",
+                    help="resolution of the classical frontend's DIS flow: full measured more "
+                         "accurate on all four benches (hololens-000, KITTI 06, the generated "
+                         "dynamic and static scenes) at about half the speed (BENCHMARKS.md, "
+                         "twenty-first session)")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing output folder of an earlier run")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -90,6 +95,8 @@ def pose_config(args) -> PoseConfig:
         cfg.tracker.backend_ba.damping_scale = args.backend_damping
         cfg.tracker.forward_damping_scale = None  # the user's factor, whatever the motion
     cfg.dis.match_exposure = args.match_exposure
+    if args.flow_resolution == "full":
+        cfg.dis = cfg.dis.at_downsample(1)
     return cfg
 
 

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -67,6 +68,12 @@ class DISConfig:
     KITTI, whose exposure is constant: under forward motion the start's overlap is a poor
     sample and the matched gain is 9-14 % off. It also lowered the generated dynamic
     scenes' mask IoU (0.61 -> 0.58; BENCHMARKS.md, sixteenth session)."""
+
+    def at_downsample(self, downsample: int) -> "DISConfig":
+        """These settings with DIS at working resolution / ``downsample``; ``fb_sigma``, in
+        pixels of the DIS resolution, keeps its size in working pixels."""
+        return dataclasses.replace(self, downsample=downsample,
+                                   fb_sigma=self.fb_sigma * self.downsample / downsample)
 
 
 def _gray(image: Tensor, factor: int) -> np.ndarray:
