@@ -2,6 +2,7 @@
 
     python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic] [--rgbd] [--simulated-prior]
                                         [--segments 0:90 90:180 ...] [--oracle-flow 0 0.3] [--draws 3]
+                                        [--flow-resolution full]
 
 Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
 kitti-06-first51 (driving; the target's 51 frames and three sub-ranges, see
@@ -38,9 +39,13 @@ from wildpose.synth import SceneConfig, generate, write_tum
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
+POSE_OPTIONS: list[str] = []
+"""wp-pose options added to every run of the bench (set from ``--flow-resolution``)."""
+
+
 def run_cli(args: list[str]) -> float:
     t = time.perf_counter()
-    if wp_pose(args + ["--quiet"]) != 0:
+    if wp_pose(args + POSE_OPTIONS + ["--quiet"]) != 0:
         raise RuntimeError(f"wp-pose failed: {args}")
     return time.perf_counter() - t
 
@@ -227,10 +232,13 @@ def main() -> int:
     ap.add_argument("--draws", type=int, default=1,
                     help="run monocular hololens and the KITTI ranges this many times, the focal "
                          "lengths changed in their sixth significant digit each time (default 1)")
+    ap.add_argument("--flow-resolution", choices=["half", "full"], default="half",
+                    help="wp-pose --flow-resolution for every run (default half, wp-pose's)")
     args = ap.parse_args()
     if args.draws < 1:
         ap.error(f"--draws must be at least 1, got {args.draws}")
-    out: dict = {}
+    POSE_OPTIONS[:] = ["--flow-resolution", args.flow_resolution]
+    out: dict = {"flow_resolution": args.flow_resolution}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         if not args.skip_real and SHARED.is_dir():
