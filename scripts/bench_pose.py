@@ -2,7 +2,7 @@
 
     python scripts/bench_pose.py --json [--skip-real] [--skip-synthetic] [--rgbd] [--simulated-prior]
                                         [--segments 0:90 90:180 ...] [--oracle-flow 0 0.3] [--draws 3]
-                                        [--flow-resolution full]
+                                        [--flow-resolution auto|half|full]
 
 Real sequences (../shared/data): hololens-000 (373 frames, handheld indoor) and
 kitti-06-first51 (driving; the target's 51 frames and three sub-ranges, see
@@ -232,8 +232,8 @@ def main() -> int:
     ap.add_argument("--draws", type=int, default=1,
                     help="run monocular hololens and the KITTI ranges this many times, the focal "
                          "lengths changed in their sixth significant digit each time (default 1)")
-    ap.add_argument("--flow-resolution", choices=["half", "full"], default="half",
-                    help="wp-pose --flow-resolution for every run (default half, wp-pose's)")
+    ap.add_argument("--flow-resolution", choices=["auto", "half", "full"], default="auto",
+                    help="wp-pose --flow-resolution for every run (default auto, wp-pose's)")
     args = ap.parse_args()
     if args.draws < 1:
         ap.error(f"--draws must be at least 1, got {args.draws}")

@@ -143,19 +143,23 @@ def test_an_explicit_backend_damping_holds_whatever_the_motion():
     assert cfg.tracker.backend_ba.damping_scale == 0.5 and cfg.tracker.forward_damping_scale is None
 
 
-def test_full_resolution_flow_keeps_the_forward_backward_scale_in_working_pixels():
+def test_flow_resolutions_keep_the_forward_backward_scale_in_working_pixels():
     import argparse
 
     from wildpose.cli.pose import add_input_arguments, pose_config
 
     ap = argparse.ArgumentParser()
     add_input_arguments(ap)
-    half = pose_config(ap.parse_args(["v.mp4"])).dis
+    auto = pose_config(ap.parse_args(["v.mp4"])).dis
+    half = pose_config(ap.parse_args(["v.mp4", "--flow-resolution", "half"])).dis
     full = pose_config(ap.parse_args(["v.mp4", "--flow-resolution", "full", "--match-exposure"])).dis
-    assert (half.downsample, half.fb_sigma) == (2, 1.0)
+    # auto: half resolution, full once the warm-up sees a camera moving forward.
+    assert (auto.downsample, auto.fb_sigma, auto.forward_downsample) == (2, 1.0, 1)
+    assert (half.downsample, half.fb_sigma, half.forward_downsample) == (2, 1.0, None)
     # 1 px at half resolution is 2 px at full; the other settings carry over.
-    assert (full.downsample, full.fb_sigma, full.match_exposure) == (1, 2.0, True)
-    assert full.at_downsample(2) == PoseConfig().dis.__class__(match_exposure=True)
+    assert (full.downsample, full.fb_sigma, full.match_exposure, full.forward_downsample) == (1, 2.0, True, None)
+    assert full.at_downsample(2) == PoseConfig().dis.__class__(match_exposure=True, forward_downsample=None)
+    assert auto.at_downsample(1) == PoseConfig().dis.__class__(downsample=1, fb_sigma=2.0)
 
 
 @pytest.mark.parametrize("flag,field", [

@@ -62,9 +62,9 @@ def test_the_global_bas_of_a_forward_camera_use_less_damping():
 
 
 def test_kitti_is_tracked_as_forward_motion(shared_data):
-    # KITTI 06's first 51 frames: every global BA runs at a tenth of the damping. Over nine
-    # draws of the focal length that took the median ATE from 0.60 to 0.47 m (BENCHMARKS.md,
-    # twentieth session); this draw gives 0.36 m (0.35 m before, a lucky draw).
+    # KITTI 06's first 51 frames: every global BA runs at a tenth of the damping (over nine
+    # draws of the focal length, median ATE 0.60 -> 0.47 m; BENCHMARKS.md, twentieth
+    # session), and the flow is computed at full resolution (twenty-third session).
     from eval.datasets import kitti
     from eval.metrics.trajectory import ate
     from wildpose.io import Calibration, open_source
@@ -74,4 +74,80 @@ def test_kitti_is_tracked_as_forward_motion(shared_data):
     res, _ = estimate_poses(open_source(str(seq.frame_paths[0].parent)), Calibration(seq.intrinsics),
                             PoseConfig(), progress=False)
     assert res.counts["global_ba_forward"] == res.counts["global_ba"] >= 2
+    assert res.counts["frontend_for_forward_motion"] == 1
     assert ate(res.c2w, seq.gt_c2w).rmse < 0.5
+
+
+def test_kitti_switched_at_the_warmup_is_the_full_resolution_run(shared_data):
+    # Switched before any flow is computed, the run is the one full resolution gives from
+    # its first frame, exactly.
+    import cv2
+
+    from eval.datasets import kitti
+    from wildpose.io import Calibration, frames_from_arrays
+    from wildpose.pipeline import PoseConfig, estimate_poses
+
+    seq = kitti.load(shared_data, "kitti-06-first51")
+    rgb = np.stack([cv2.imread(str(p))[..., ::-1] for p in seq.frame_paths[:24]])
+    full = PoseConfig()
+    full.dis = full.dis.at_downsample(1)
+    full.dis.forward_downsample = None
+    runs = [estimate_poses(frames_from_arrays(rgb, np.arange(24) / 10.0), Calibration(seq.intrinsics),
+                           cfg, progress=False)[0] for cfg in (PoseConfig(), full)]
+    assert runs[0].counts.pop("frontend_for_forward_motion") == 1
+    assert "frontend_for_forward_motion" not in runs[1].counts
+    assert np.array_equal(runs[0].c2w, runs[1].c2w)
+    assert np.array_equal(runs[0].keyframe_disps, runs[1].keyframe_disps)
+    assert runs[0].counts == runs[1].counts
+
+
+def test_warmup_keyframes_moving_forward_switch_the_flow_to_full_resolution():
+    from wildpose.frontend.classical import DISConfig, DISFlowOperator, ResidualMotionMasker, _gray
+    from wildpose.tracker.config import TrackerConfig
+    from wildpose.tracker.tracker import Tracker, _to_tensor_image, encode_frame
+
+    K = (100.0, 100.0, 64.0, 48.0)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for _ in range(8)]
+
+    def warmed_up(direction, placed_by_corners=True, config=None, dis=None):
+        tracker = Tracker(K, (96, 128), DISFlowOperator(dis), ResidualMotionMasker(), config=config)
+        for k, image in enumerate(images):
+            feats = encode_frame(tracker.operator, tracker.masker, _to_tensor_image(image), k)
+            tracker.store.append(k, k / 30, feats)
+        tracker.store.poses = path(direction, n=8).float()
+        tracker._warmup_images = list(images)
+        if placed_by_corners:
+            tracker.counts["warmup_from_corners"] = 8
+        tracker._choose_frontend_settings()
+        assert tracker._warmup_images == []  # nothing kept past the warm-up
+        return tracker
+
+    car = warmed_up((0, 0, 1))
+    assert car.counts["frontend_for_forward_motion"] == 1
+    assert (car.operator.cfg.downsample, car.operator.cfg.fb_sigma, car.operator._pool) == (1, 2.0, 8)
+    # Every warm-up keyframe is encoded again, as a full-resolution run would have encoded it.
+    for k, image in enumerate(images):
+        assert torch.equal(car.store.features["gray"][k], torch.from_numpy(_gray(_to_tensor_image(image), 1)))
+    assert car.store.features["frame_index"][3] == 3
+    assert not car.operator.for_forward_motion()  # once only
+
+    # 10 degrees off the axis is forward for the damping, not for the flow's resolution.
+    ten_degrees = (np.sin(np.radians(10)), 0, np.cos(np.radians(10)))
+    for tracker in (warmed_up((1, 0, 0.2)), warmed_up(ten_degrees),
+                    warmed_up((0, 0, 1), placed_by_corners=False),  # poses from no geometry
+                    warmed_up((0, 0, 1), config=TrackerConfig(forward_frontend_max_angle=None)),
+                    warmed_up((0, 0, 1), dis=DISConfig(forward_downsample=None))):
+        assert "frontend_for_forward_motion" not in tracker.counts
+        assert tracker.operator.cfg.downsample == 2
+        assert tracker.store.features["gray"][0].shape == (48, 64)
+    assert warmed_up(ten_degrees)._backend_ba().damping_scale == pytest.approx(0.1)
+
+
+def test_bad_flow_resolutions_are_refused():
+    from wildpose.frontend.classical import DISConfig, DISFlowOperator
+
+    with pytest.raises(ValueError, match="forward_downsample must be 1, 2 or 4"):
+        DISFlowOperator(DISConfig(forward_downsample=3))
+    with pytest.raises(ValueError, match="downsample must be 1, 2 or 4"):
+        DISFlowOperator(DISConfig(downsample=8))

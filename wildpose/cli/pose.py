@@ -73,11 +73,14 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
                          "handheld indoor video (hololens-000 segments, three draws), worse on "
                          "driving video (KITTI 06) and on the generated dynamic scenes' masks; "
                          "BENCHMARKS.md")
-    ap.add_argument("--flow-resolution", choices=["half", "full"], default="half",
+    ap.add_argument("--flow-resolution", choices=["auto", "half", "full"], default="auto",
                     help="resolution of the classical frontend's DIS flow: full measured more "
                          "accurate on all four benches (hololens-000, KITTI 06, the generated "
-                         "dynamic and static scenes) at about half the speed (BENCHMARKS.md, "
-                         "twenty-first session)")
+                         "dynamic and static scenes) at about half the speed, and most on "
+                         "driving video; auto (default) is full for a camera whose warm-up "
+                         "keyframes travel within 5 degrees of their optical axis, as a car's "
+                         "does, and half otherwise (BENCHMARKS.md, twenty-first and "
+                         "twenty-third sessions)")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing output folder of an earlier run")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -97,6 +100,8 @@ def pose_config(args) -> PoseConfig:
     cfg.dis.match_exposure = args.match_exposure
     if args.flow_resolution == "full":
         cfg.dis = cfg.dis.at_downsample(1)
+    if args.flow_resolution != "auto":
+        cfg.dis.forward_downsample = None
     return cfg
 
 

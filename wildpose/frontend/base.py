@@ -68,6 +68,13 @@ class UpdateOperator(ABC):
         do by default (a recurrent operator refines from its own state)."""
         return state
 
+    def for_forward_motion(self) -> bool:
+        """Switch to this operator's settings for a camera that travels along its optical
+        axis, as a car's does. The tracker calls it once, after the warm-up's corners
+        have placed its keyframes and before any edge exists; True means the settings
+        changed and every frame must be encoded again. Nothing to do by default."""
+        return False
+
 
 class MotionMasker(ABC):
     """Per-edge motion mask M_ij [E, h, w] in [0, 1], 1 = static for the pair (i, j)."""

@@ -1,8 +1,8 @@
 """Weight-free implementations of the learned contracts.
 
-- :class:`DISFlowOperator`: OpenCV DIS optical flow at half working resolution (by default), initialised
-  from the geometry-induced flow, with forward-backward and photometric confidence, pooled
-  to 1/8 resolution. It is recomputed when the induced flow has moved away from the flow it
+- :class:`DISFlowOperator`: OpenCV DIS optical flow at half working resolution (full for a
+  camera that travels forward, by default), initialised from the geometry-induced flow,
+  with forward-backward and photometric confidence, pooled to 1/8 resolution. It is recomputed when the induced flow has moved away from the flow it
   was initialised with, so it follows the BA like the learned operator's iterations do.
 - :class:`ResidualMotionMasker`: a pixel is dynamic for edge (i, j) when the observed flow
   disagrees with the rigid flow of the current poses and disparities by much more than the
@@ -42,6 +42,15 @@ class DISConfig:
     """OpenCV DIS preset: ultrafast, fast or medium."""
     downsample: int = 2
     """DIS runs at working resolution / downsample (1, 2 or 4)."""
+    forward_downsample: int | None = 1
+    """``downsample`` for a camera that travels along its optical axis (None: keep it;
+    :meth:`DISFlowOperator.for_forward_motion`). Full resolution is better on every bench
+    at about half the speed, and most where the camera moves forward: KITTI 06 frames
+    0:51, 0.36 / 0.47 / 0.48 -> 0.06 / 0.16 / 0.09 m in three draws, all ten start and end
+    ranges within 0.36 m in each of them; hololens-000's median over six draws 0.34 ->
+    0.30 m, within its spread (BENCHMARKS.md, twenty-first and twenty-third sessions).
+    Under forward motion the parallax is small near the direction of travel, and that
+    is where the depth, and so the scale, is decided."""
     fb_sigma: float = 1.0
     """Forward-backward error (px of the DIS resolution) at which confidence falls to exp(-1)."""
     photo_sigma: float = 0.08
@@ -135,8 +144,10 @@ class DISFlowOperator(UpdateOperator):
         self.cfg = config or DISConfig()
         if self.cfg.preset not in _PRESETS:
             raise ValueError(f"unknown DIS preset {self.cfg.preset!r}; choose {sorted(_PRESETS)}")
-        if self.cfg.downsample not in (1, 2, 4):
-            raise ValueError(f"DISConfig.downsample must be 1, 2 or 4, got {self.cfg.downsample}")
+        for name in ("downsample", "forward_downsample"):
+            value = getattr(self.cfg, name)
+            if value not in (1, 2, 4) and not (name == "forward_downsample" and value is None):
+                raise ValueError(f"DISConfig.{name} must be 1, 2 or 4, got {value}")
         if self.cfg.workers < 1:
             raise ValueError(f"DISConfig.workers must be at least 1, got {self.cfg.workers}")
         self._local = threading.local()
@@ -148,6 +159,15 @@ class DISFlowOperator(UpdateOperator):
         if not hasattr(self._local, "dis"):
             self._local.dis = cv2.DISOpticalFlow_create(_PRESETS[self.cfg.preset])
         return self._local.dis
+
+    def for_forward_motion(self) -> bool:
+        """DIS at ``forward_downsample`` from now on; True when that changed it."""
+        d = self.cfg.forward_downsample
+        if d is None or d == self.cfg.downsample:
+            return False
+        self.cfg = self.cfg.at_downsample(d)
+        self._pool = 8 // d
+        return True
 
     def encode(self, image: Tensor) -> Features:
         return {"gray": torch.from_numpy(_gray(image, self.cfg.downsample))}

@@ -128,3 +128,11 @@ class TrackerConfig:
     7 of them; BENCHMARKS.md, twentieth session). On handheld video the same factor is
     worse (hololens-000 and the generated dynamic scenes' masks), and there the rule does
     not fire."""
+    forward_frontend_max_angle: float | None = 5.0
+    """Warm-up keyframes that travel within this many degrees of their optical axis, as
+    the warm-up's corners place them (before any flow), switch the frontend to its settings
+    for forward motion (``UpdateOperator.for_forward_motion``: the classical frontend's DIS
+    at full resolution). Stricter than ``forward_max_angle`` because eight keyframes'
+    directions are noisier than a whole video's, and a wrong switch costs half the speed:
+    measured at the warm-up, KITTI 06's ten start and end ranges 0.6-1.7 degrees,
+    hololens-000 from eight starts 14-153 (None: never)."""

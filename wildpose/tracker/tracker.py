@@ -135,6 +135,7 @@ class Tracker:
         self._newest_view = None  # the newest keyframe's corners (a TwoView)
         self._keypoints = {}  # input frame index -> Keypoints of each keyframe, for revisits
         self._warmup_chain = None  # the warm-up keyframes' corners (a CornerChain)
+        self._warmup_images: list[np.ndarray] = []  # to encode again (for_forward_motion)
         self.initialized = False
         self.frames: list[tuple[int, float]] = []
         self.sharpness: list[float] = []  # one per frame, as self.frames
@@ -206,8 +207,6 @@ class Tracker:
     # ------------------------------------------------------------------ keyframes
     def _add_keyframe(self, frame_index, timestamp, image):
         img = _to_tensor_image(image)
-        with self._timer("encode"):
-            feats = encode_frame(self.operator, self.masker, img, frame_index)
         prior = None
         if self.depth_prior is not None:
             depth = self.depth_prior.depth(frame_index, img)
@@ -216,6 +215,11 @@ class Tracker:
         view = self.locator.describe(image) if self.locator is not None else None
         if not self.initialized and view is not None:
             self._extend_warmup(view, frame_index)  # may run the warm-up on the keyframes so far
+        if not self.initialized:
+            self._warmup_images.append(image.copy())  # the reader may reuse its buffer
+        # Encoded after the warm-up may have run: it can change the operator's settings.
+        with self._timer("encode"):
+            feats = encode_frame(self.operator, self.masker, img, frame_index)
         n = len(self.store)
         if prior is not None and (prior > 0).any():
             disp = torch.where(prior > 0, prior, prior[prior > 0].median())
@@ -248,6 +252,7 @@ class Tracker:
     def _initialize(self):
         n = len(self.store)
         self._start_from_corners()
+        self._choose_frontend_settings()
         pairs = [(i, j) for i in range(n) for j in range(n) if i != j and abs(i - j) <= 3]
         self._add_edges(pairs)
         self._rounds(self.cfg.warmup_iters, t0=1)
@@ -257,6 +262,27 @@ class Tracker:
         self._add_edges(extra)
         self._rounds(self.cfg.warmup_iters, t0=1)
         self.initialized = True
+
+    def _choose_frontend_settings(self):
+        """Give a camera that travels forward the frontend's settings for it, judged from
+        the warm-up keyframes the corners placed, before any edge has been computed; the
+        run is then the one those settings would have given from its first frame."""
+        images, self._warmup_images = self._warmup_images[:len(self.store)], []
+        limit = self.cfg.forward_frontend_max_angle
+        if limit is None or "warmup_from_corners" not in self.counts:
+            return
+        angle = travel_angle(self.store.poses)
+        if angle is None or angle >= limit or not self.operator.for_forward_motion():
+            return
+        log.info("the warm-up keyframes travel along the optical axis (median %.1f degrees "
+                 "off): the frontend switches to its settings for forward motion", angle)
+        self.counts["frontend_for_forward_motion"] = 1
+        with self._timer("encode"):
+            for k, image in enumerate(images):
+                feats = encode_frame(self.operator, self.masker, _to_tensor_image(image),
+                                     self.store.frame_index[k])
+                for name, value in feats.items():
+                    self.store.features[name][k] = value
 
     def _extend_warmup(self, view, frame_index: int) -> None:
         """Follow the warm-up's corners into a new keyframe's view. If they barely reach it
