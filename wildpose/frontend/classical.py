@@ -2,8 +2,9 @@
 
 - :class:`DISFlowOperator`: OpenCV DIS optical flow at half working resolution (full for a
   camera that travels forward, by default), initialised from the geometry-induced flow,
-  with forward-backward and photometric confidence, pooled to 1/8 resolution. It is recomputed when the induced flow has moved away from the flow it
-  was initialised with, so it follows the BA like the learned operator's iterations do.
+  with forward-backward and photometric confidence, pooled to 1/8 resolution. It is
+  recomputed when the induced flow has moved away from the flow it was initialised with,
+  so it follows the BA like the learned operator's iterations do.
 - :class:`ResidualMotionMasker`: a pixel is dynamic for edge (i, j) when the observed flow
   disagrees with the rigid flow of the current poses and disparities by much more than the
   edge's robust residual scale; spatially smoothed, re-estimated at every BA iteration.
@@ -46,9 +47,10 @@ class DISConfig:
     """``downsample`` for a camera that travels along its optical axis (None: keep it;
     :meth:`DISFlowOperator.for_forward_motion`). Full resolution is better on every bench
     at about half the speed, and most where the camera moves forward: KITTI 06 frames
-    0:51, 0.36 / 0.47 / 0.48 -> 0.06 / 0.16 / 0.09 m in three draws, all ten start and end
-    ranges within 0.36 m in each of them; hololens-000's median over six draws 0.34 ->
-    0.30 m, within its spread (BENCHMARKS.md, twenty-first and twenty-third sessions).
+    0:51 in three draws, 0.30 / 0.34 / 0.84 -> 0.12 / 0.21 / 0.11 m, and of ten start and
+    end ranges in each draw, 14 of 30 over 0.5 m -> 1 (on an earlier machine: 0.36 / 0.47 /
+    0.48 -> 0.06 / 0.16 / 0.09 m); hololens-000's median over six draws only 0.34 -> 0.30
+    m, within its spread (BENCHMARKS.md, twenty-first and twenty-third sessions).
     Under forward motion the parallax is small near the direction of travel, and that
     is where the depth, and so the scale, is decided."""
     fb_sigma: float = 1.0
