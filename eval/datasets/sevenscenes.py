@@ -20,7 +20,6 @@ INTRINSICS = (585.0, 585.0, 320.0, 240.0)
 DEPTH_SCALE = 1000.0
 INVALID_DEPTH = 65535
 FPS = 30.0
-SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 
 
 def _folder(root: Path, sequence: str) -> Path:

@@ -75,7 +75,6 @@ class TrackerConfig:
     loop_min_gap: int = 20
     """Minimum keyframe-count gap between the ends of a loop edge."""
     loop_thresh: float = 50.0
-    loop_radius: int = 1
     loop_nms: int = 10
     loop_min_confidence: float = 0.35
     """A loop edge is kept only if its mean flow confidence reaches this, both ways."""
