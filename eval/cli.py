@@ -32,7 +32,8 @@ def _parser() -> argparse.ArgumentParser:
     def common(p):
         p.add_argument("--dataset", required=True, help="dataset or protocol name (see `wp-eval protocols`)")
         p.add_argument("--root", required=True, type=Path, help="dataset root, as distributed")
-        p.add_argument("--sequences", nargs="+", help="sequence ids, each required (default: those of the protocol's that "
+        p.add_argument("--sequences", nargs="+", help="sequence ids, each required "
+                       "(default: those of the protocol's that "
                             "are under --root; the report names the others)")
         p.add_argument("--pred", type=Path, help="evaluate existing outputs PRED/<sequence>/ instead of running")
         p.add_argument("--out", type=Path, help="report folder (default: wp-eval-<protocol>-<command>)")

@@ -75,7 +75,9 @@ def _published_avg(protocol: Protocol, table: PublishedTable, method: str) -> fl
     return None
 
 
-def _pose_table(protocol: Protocol, results, alignment: str) -> tuple[list[str], list[list], list[list[str]], list[str]]:
+def _pose_table(
+    protocol: Protocol, results, alignment: str
+) -> tuple[list[str], list[list], list[list[str]], list[str]]:
     """Header, CSV rows (raw numbers), Markdown rows and footnotes of the main pose table."""
     cols = list(protocol.columns)
     header = ["Method", *cols, "Avg."]

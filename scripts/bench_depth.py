@@ -23,7 +23,8 @@ Initialisation (``"init"`` in the JSON), chosen by ``--init``:
   from small baselines. The generator sequences are tracked whole either way. With
   ``--prior simulated`` both stages also get a depth prior (``--depth-prior``): a mono-depth
   network's output, simulated from the ground truth (``videodepth.metrics.
-  simulate_mono_depth``), so the optimiser starts from the prior as MegaSaM's does. ``--inputs-cache DIR`` keeps the pose
+  simulate_mono_depth``), so the optimiser starts from the prior as MegaSaM's does.
+  ``--inputs-cache DIR`` keeps the pose
   folders (and prior maps) in DIR and reuses them, so that experiments on the depth stage
   skip the pose stage (minutes); a kept folder is the output of the pose stage *at the time
   it was written*, so delete it after changing the pose stage. Reported numbers come from
@@ -32,7 +33,8 @@ Initialisation (``"init"`` in the JSON), chosen by ``--init``:
 Metrics: Abs.Rel, delta < 1.25, log-RMSE against ground truth with one median-based
 scale-and-shift per sequence (eval.metrics, MegaSaM protocol), at the ground truth's
 resolution (predictions upsampled bilinearly), of the optimised depth (``_cvd``) and of the
-optimiser's starting depth (``_init``: the initialisation as resampled onto its grid); temporal consistency with the poses the
+optimiser's starting depth (``_init``: the initialisation as resampled onto its grid);
+temporal consistency with the poses the
 optimiser used (ground truth, or wp-pose's with ``--init wp-pose``) on static ground-truth
 pixels; mesh Chamfer distance (cm) between the TSDF mesh of the
 optimised depth and the TSDF mesh of ground-truth depth, both with the same poses and masks.
@@ -58,8 +60,7 @@ from eval.datasets import load  # noqa: E402
 from eval.metrics import DepthEvalConfig, depth_metrics  # noqa: E402
 from videodepth.cvd import CVDConfig, optimize_depth, scale_intrinsics  # noqa: E402
 from videodepth.fusion import chamfer_distance, sample_mesh, tsdf_mesh  # noqa: E402
-from videodepth.metrics import (simulate_ba_init, simulate_mono_depth,  # noqa: E402
-                                temporal_consistency)
+from videodepth.metrics import simulate_ba_init, simulate_mono_depth, temporal_consistency  # noqa: E402
 
 PRIOR = ("GT depth at 1/2 res, 15% smooth log-depth warp (correlated over 1/10 of the width), "
          "10% per-frame scale error")

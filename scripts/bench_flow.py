@@ -235,9 +235,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"{op['share_over_1']:.3f} over 1 (start: {st['median_cells']:.3f}, {st['share_over_1']:.3f}); "
                   f"bias along the flow {100 * op['flow_bias']:+.2f} % ({100 * cf['flow_bias_weighted']:+.2f} % "
                   f"confidence-weighted; start {100 * st['flow_bias']:+.2f} %); "
-                  f"confidence AUC {cf['auc']:.3f}, its share on cells over 1: {cf['confidence_share_on_cells_over_1']:.3f}")
+                  f"confidence AUC {cf['auc']:.3f}, its share on cells over 1: "
+                  f"{cf['confidence_share_on_cells_over_1']:.3f}")
             for b in cf["bins"]:
-                print(f"   confidence {b['confidence'][0]:.2f}-{b['confidence'][1]:.2f}: {b['share_of_cells']:.2f} of cells, "
+                print(f"   confidence {b['confidence'][0]:.2f}-{b['confidence'][1]:.2f}: "
+                      f"{b['share_of_cells']:.2f} of cells, "
                       f"median error {b['median_cells']:.2f}, {b['share_over_1']:.2f} over 1")
     return 0
 

@@ -24,8 +24,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from wildpose.io import (Calibration, OutputFolder, PoseResult, Preprocessor, open_source,
-                         parse_intrinsics, write_pose_outputs)
+from wildpose.io import (
+    Calibration,
+    OutputFolder,
+    PoseResult,
+    Preprocessor,
+    open_source,
+    parse_intrinsics,
+    write_pose_outputs,
+)
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

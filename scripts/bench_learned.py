@@ -21,8 +21,7 @@ import time
 
 import torch
 
-from wildpose.frontend.learned import (LearnedFrontendConfig, build_learned_frontend,
-                                       learned_frontend)
+from wildpose.frontend.learned import LearnedFrontendConfig, build_learned_frontend, learned_frontend
 from wildpose.geometry import pixel_grid
 from wildpose.nets import MASt3RBackbone, WildPoseConfig, WildPoseNet
 from wildpose.runtime import resolve_device, synchronize

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from script_loader import load_script
+
 from wildpose.frontend.classical import DISConfig
 
 

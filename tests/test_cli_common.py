@@ -76,8 +76,9 @@ def test_ctrl_c_while_a_command_starts_is_one_line(monkeypatch, capsys):
 
 def test_every_console_script_reaches_its_command(monkeypatch, capsys):
     import sys
-    import tomllib
     from pathlib import Path
+
+    import tomllib
 
     from wildpose.cli import launch
 

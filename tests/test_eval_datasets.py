@@ -143,8 +143,10 @@ def test_scannet_export(tmp_path):
         pose = c2w[i] if i != 1 else np.full((4, 4), -np.inf)
         (folder / "pose" / f"{i}.txt").write_text("\n".join(" ".join(str(v) for v in r) for r in pose))
     (folder / "intrinsic").mkdir()
-    np.savetxt(folder / "intrinsic" / "intrinsic_color.txt", np.array([[1170, 0, 647, 0], [0, 1170, 483, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]))
-    np.savetxt(folder / "intrinsic" / "intrinsic_depth.txt", np.array([[577, 0, 319, 0], [0, 577, 239, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]))
+    np.savetxt(folder / "intrinsic" / "intrinsic_color.txt",
+               np.array([[1170, 0, 647, 0], [0, 1170, 483, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]))
+    np.savetxt(folder / "intrinsic" / "intrinsic_depth.txt",
+               np.array([[577, 0, 319, 0], [0, 577, 239, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]))
     seq = datasets.load("scannet", tmp_path, "scene0059_00")
     np.testing.assert_array_equal(seq.gt_valid, [True, False, True])
     np.testing.assert_allclose(seq.gt_c2w[2], c2w[2])

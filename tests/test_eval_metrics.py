@@ -8,8 +8,17 @@ from eval_fixtures import smooth_trajectory
 from scipy.spatial.transform import Rotation
 
 from eval.io import nearest_rotation, read_matrix_rows, read_tum, write_tum
-from eval.metrics import (DepthEvalConfig, associate, ate, ate_scale_normalised, depth_metrics,
-                          drift_profile, mask_scores, rpe, umeyama)
+from eval.metrics import (
+    DepthEvalConfig,
+    associate,
+    ate,
+    ate_scale_normalised,
+    depth_metrics,
+    drift_profile,
+    mask_scores,
+    rpe,
+    umeyama,
+)
 from wildpose.errors import InputError
 
 

@@ -9,10 +9,29 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from wildpose.geometry import (
-    backproject, matrix_to_quat, project, projective_transform, quat_to_matrix, se3_act,
-    se3_adjoint, se3_exp, se3_from_matrix, se3_inv, se3_log, se3_mul, se3_to_matrix,
-    sim3_act, sim3_adjoint, sim3_exp, sim3_from_matrix, sim3_inv, sim3_log, sim3_mul,
-    sim3_to_matrix, so3_exp, so3_log,
+    backproject,
+    matrix_to_quat,
+    project,
+    projective_transform,
+    quat_to_matrix,
+    se3_act,
+    se3_adjoint,
+    se3_exp,
+    se3_from_matrix,
+    se3_inv,
+    se3_log,
+    se3_mul,
+    se3_to_matrix,
+    sim3_act,
+    sim3_adjoint,
+    sim3_exp,
+    sim3_from_matrix,
+    sim3_inv,
+    sim3_log,
+    sim3_mul,
+    sim3_to_matrix,
+    so3_exp,
+    so3_log,
 )
 
 D = torch.float64

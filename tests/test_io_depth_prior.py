@@ -7,8 +7,7 @@ import torch
 
 from wildpose.errors import InputError, MissingInputError
 from wildpose.frontend.base import DepthPrior
-from wildpose.io import (Calibration, FileDepthPrior, NoDepthPrior, Preprocessor, open_source,
-                         read_depth_file)
+from wildpose.io import Calibration, FileDepthPrior, NoDepthPrior, Preprocessor, open_source, read_depth_file
 
 SIZE = (60, 80)
 

@@ -9,8 +9,18 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from wildpose.errors import InputError, OutputExistsError
-from wildpose.io import (OutputFolder, PoseResult, plot_trajectory, read_pose_outputs, read_tum,
-                         save_json, save_npz, save_png, write_pose_outputs, write_tum)
+from wildpose.io import (
+    OutputFolder,
+    PoseResult,
+    plot_trajectory,
+    read_pose_outputs,
+    read_tum,
+    save_json,
+    save_npz,
+    save_png,
+    write_pose_outputs,
+    write_tum,
+)
 from wildpose.io.intrinsics import resize_intrinsics
 
 

@@ -11,15 +11,23 @@ import torch
 import torch.nn.functional as F
 
 from wildpose.errors import InputError
-from wildpose.nets import (MAST3R_KEY_MAP, CheckpointMismatchError, MASt3RBackbone, MASt3RConfig,
-                           WildPoseConfig, WildPoseNet, convex_upsample, load_weights,
-                           load_wildpose_net, read_checkpoint, save_checkpoint)
+from wildpose.nets import (
+    MAST3R_KEY_MAP,
+    CheckpointMismatchError,
+    MASt3RBackbone,
+    MASt3RConfig,
+    WildPoseConfig,
+    WildPoseNet,
+    convex_upsample,
+    load_weights,
+    load_wildpose_net,
+    read_checkpoint,
+    save_checkpoint,
+)
 from wildpose.nets.checkpoint import check_state_dict, expected_keys
-from wildpose.nets.corr import (build_corr_pyramid, lookup_corr_features, lookup_corr_pyramid,
-                                pool_features)
+from wildpose.nets.corr import build_corr_pyramid, lookup_corr_features, lookup_corr_pyramid, pool_features
 from wildpose.nets.mast3r import RoPE2D, SelfAttention, patch_positions
 from wildpose.nets.update import GraphAgg, UpdateConfig, UpdateModule
-
 
 
 # ----------------------------------------------------------------------------- RoPE

@@ -13,12 +13,22 @@ import torch.nn.functional as F
 from wildpose.ba import BAConfig, bundle_adjust
 from wildpose.errors import InputError, MissingInputError
 from wildpose.frontend.base import DepthPrior, MotionMasker, UpdateOperator
-from wildpose.frontend.learned import (LearnedFrontendConfig, MissingPackageError,
-                                       MoGe2DepthPrior, build_learned_frontend, learned_frontend)
+from wildpose.frontend.learned import (
+    LearnedFrontendConfig,
+    MissingPackageError,
+    MoGe2DepthPrior,
+    build_learned_frontend,
+    learned_frontend,
+)
 from wildpose.geometry import projective_transform, se3_identity
-from wildpose.nets import (CheckpointMismatchError, MASt3RBackbone, MASt3RConfig, WildPoseConfig,
-                           WildPoseNet, save_checkpoint)
-
+from wildpose.nets import (
+    CheckpointMismatchError,
+    MASt3RBackbone,
+    MASt3RConfig,
+    WildPoseConfig,
+    WildPoseNet,
+    save_checkpoint,
+)
 
 H, W = 64, 96
 FX = 80.0

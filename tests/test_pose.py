@@ -189,7 +189,8 @@ def test_missing_and_one_frame_inputs_are_refused(tmp_path, capsys):
     assert "nope.mp4" in capsys.readouterr().err
     seq = generate(SceneConfig(height=96, width=128, frames=1, motion="linear", dynamic=0, seed=0))
     write_tum(seq, tmp_path / "one", video=False)
-    assert wp_pose([str(tmp_path / "one"), "--intrinsics", *map(str, seq.intrinsics), "--out", str(tmp_path / "o")]) == 2
+    args = [str(tmp_path / "one"), "--intrinsics", *map(str, seq.intrinsics), "--out", str(tmp_path / "o")]
+    assert wp_pose(args) == 2
     assert "frame" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 

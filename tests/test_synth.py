@@ -133,7 +133,8 @@ def test_moved_mask_is_where_3d_points_moved(dyn):
     for i, j in [(0, 6), (4, 15)]:
         flow, occ, moved = dyn.flow(i, j)
         v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-        ray = lambda uu, vv, d: np.stack([(uu - cx) / fx * d, (vv - cy) / fy * d, d], -1)
+        def ray(uu, vv, d):
+            return np.stack([(uu - cx) / fx * d, (vv - cy) / fy * d, d], -1)
         xi = ray(u, v, dyn.depth[i]) @ dyn.c2w[i][:3, :3].T + dyn.c2w[i][:3, 3]
         tu, tv = u + flow[..., 0], v + flow[..., 1]
         col, row = np.rint(tu).astype(int).clip(0, W - 1), np.rint(tv).astype(int).clip(0, H - 1)
@@ -236,7 +237,8 @@ def test_photometric_options():
     assert 0.3 < np.abs(jpeg.rgb.astype(float) - clean.rgb).mean() < 8.0
     blur = generate(SceneConfig(**{**base.__dict__, "photometric": PhotometricConfig(motion_blur=0.8)}))
     # blur lowers the image's high-frequency energy
-    lap = lambda x: np.abs(cv2.Laplacian(x.astype(np.float32).mean(-1), cv2.CV_32F)).mean()
+    def lap(x):
+        return np.abs(cv2.Laplacian(x.astype(np.float32).mean(-1), cv2.CV_32F)).mean()
     assert lap(blur.rgb[6]) < lap(clean.rgb[6])
 
 

@@ -12,7 +12,6 @@ from wildpose.errors import InputError, MissingInputError, OutputExistsError
 from wildpose.synth import SceneConfig, composite, generate, load_posed_rgbd, write_tum
 
 
-
 def _read_list(path):
     rows = [line.split() for line in path.read_text().splitlines() if not line.startswith("#")]
     return [r[0] for r in rows], [r[1:] for r in rows]

@@ -20,9 +20,23 @@ from wildpose.geometry.projective import pixel_grid
 from wildpose.nets import MASt3RBackbone, WildPoseConfig, WildPoseNet, save_checkpoint
 from wildpose.nets.checkpoint import load_wildpose_net
 from wildpose.synth import SceneConfig, generate, write_tum
-from wildpose.train import (ClipConfig, ClipFeed, FolderClips, RawClip, SynthClips, TrainConfig, clip_graph,
-                            flow_loss, iteration_weights, mask_loss, pose_loss, prepare_clip,
-                            residual_loss, sample_frames, train)
+from wildpose.train import (
+    ClipConfig,
+    ClipFeed,
+    FolderClips,
+    RawClip,
+    SynthClips,
+    TrainConfig,
+    clip_graph,
+    flow_loss,
+    iteration_weights,
+    mask_loss,
+    pose_loss,
+    prepare_clip,
+    residual_loss,
+    sample_frames,
+    train,
+)
 from wildpose.train.clips import disparity8
 
 SIZE = (64, 96)

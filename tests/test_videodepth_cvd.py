@@ -4,16 +4,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from _videodepth_data import hololens_clip
 from scipy import ndimage
 
-from _videodepth_data import hololens_clip
 from eval.metrics import depth_metrics
 from videodepth.cvd import CVDConfig, _PairTerms, _Priors, align_prior_scale, optimize_depth
-from videodepth.flow import (DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid,
-                             geometric_flow, patch_zncc)
+from videodepth.flow import DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid, geometric_flow, patch_zncc
 from videodepth.metrics import simulate_ba_init, simulate_mono_depth, temporal_consistency
 from wildpose.errors import InputError
-
 
 
 def _numeric_check(fn, x, analytic, picks, eps=1e-6):

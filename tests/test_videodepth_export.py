@@ -5,14 +5,28 @@ import json
 import cv2
 import numpy as np
 import pytest
+from _videodepth_data import hololens_clip
 from scipy.spatial import cKDTree
 
-from _videodepth_data import hololens_clip
-from videodepth.export import (opencv_to_opengl, read_depth_png, write_colmap_text, write_depth_png,
-                               write_mesh, write_ply_points, write_preview_video,
-                               write_transforms_json)
-from videodepth.fusion import (FusionConfig, PointCloud, chamfer_distance, consistent_mask, fuse_points,
-                               sample_mesh, tsdf_mesh)
+from videodepth.export import (
+    opencv_to_opengl,
+    read_depth_png,
+    write_colmap_text,
+    write_depth_png,
+    write_mesh,
+    write_ply_points,
+    write_preview_video,
+    write_transforms_json,
+)
+from videodepth.fusion import (
+    FusionConfig,
+    PointCloud,
+    chamfer_distance,
+    consistent_mask,
+    fuse_points,
+    sample_mesh,
+    tsdf_mesh,
+)
 from wildpose.errors import InputError
 
 o3d = pytest.importorskip("open3d")

@@ -75,7 +75,8 @@ def test_run_depth_writes_every_output(done):
     assert summary["points"] > 1000 and summary["mesh_triangles"] > 1000
     assert not list(folder.glob(".depth-partial-*"))
     # The optimised depth beats the (propagated, upsampled) BA initialisation.
-    up = lambda x: np.stack([cv2.resize(m, gt.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for m in x])
+    def up(x):
+        return np.stack([cv2.resize(m, gt.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for m in x])
     kf = np.arange(0, N, 2)
     m_cvd = depth_metrics(up(depth)[kf], gt[kf])
     m_init = depth_metrics(up(1 / disps), gt[kf])
@@ -249,7 +250,8 @@ def test_depth_every_kth_frame_keeps_their_poses(shared_data, tmp_path):
     got = np.array([f["transform_matrix"] for f in frames])
     np.testing.assert_allclose(got, seq.gt_c2w[idx[sel]] @ opengl, atol=1e-6)
     # The subset's depth is as good as the same frames' depth from the full run.
-    up = lambda x: np.stack([cv2.resize(m, gt.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for m in x])
+    def up(x):
+        return np.stack([cv2.resize(m, gt.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for m in x])
     assert depth_metrics(up(depth), gt[sel]).abs_rel < 0.2
     with pytest.raises(InputError, match="at least 2"):
         run_depth(folder, config=replace(FAST, every=N), overwrite=True, progress=False)

@@ -14,8 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from wildpose.errors import WildPoseError
 from wildpose.cli.common import HelpFormatter, positive_int, run_command
+from wildpose.errors import WildPoseError
 from wildpose.runtime import tune_allocator
 
 from .cvd import CVDConfig
@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--example", action="store_true",
                     help="generate a dynamic synthetic scene and process it (also without input)")
     ap.add_argument("--mesh", action="store_true", help="fuse a TSDF mesh (needs Open3D)")
-    ap.add_argument("--mesh-formats", type=_csv, default=("ply",), help="comma-separated, any of ply,obj,glb (default: ply)")
+    ap.add_argument("--mesh-formats", type=_csv, default=("ply",),
+                    help="comma-separated, any of ply,obj,glb (default: ply)")
     ap.add_argument("--export", type=_csv, default=(),
                     help="any of colmap,nerfstudio,exr (exr: float32 depth, needs OpenEXR)")
     ap.add_argument("--no-preview", action="store_true", help="skip preview.mp4")

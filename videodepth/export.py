@@ -24,8 +24,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from wildpose.errors import InputError, MissingPackageError
-
 from wildpose.io.atomic import atomic_path, atomic_write_text
+
 from .fusion import PointCloud, _open3d
 
 __all__ = ["DEPTH_PNG_SCALE", "write_depth_png", "read_depth_png", "write_depth_exr",

@@ -36,17 +36,25 @@ import numpy as np
 from scipy import ndimage
 
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
+from wildpose.io.atomic import atomic_path, atomic_write_text
 from wildpose.io.config import config_from_mapping
 from wildpose.io.frames import FrameSource
 from wildpose.io.outputs import OutputFolder
-from wildpose.io.atomic import atomic_path, atomic_write_text
 from wildpose.pipeline import PoseConfig, run_pose
 from wildpose.runtime import progress_bar
 
 from .cvd import CVDConfig, _windows, align_prior_scale, optimize_depth, scale_intrinsics
-from .export import (openexr, write_colmap_text, write_depth_exr, write_depth_npz,
-                     write_depth_png, write_mesh, write_ply_points, write_preview_video,
-                     write_transforms_json)
+from .export import (
+    openexr,
+    write_colmap_text,
+    write_depth_exr,
+    write_depth_npz,
+    write_depth_png,
+    write_mesh,
+    write_ply_points,
+    write_preview_video,
+    write_transforms_json,
+)
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
 
 log = logging.getLogger(__name__)
@@ -236,6 +244,7 @@ def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: n
     """Depth prior files -> disparity [M, h, w] of the frames at ``positions`` (``ba_init``:
     theirs) in the poses' scale, and the scale used (from the keyframes)."""
     import torch
+
     from wildpose.io.depth_prior import FileDepthPrior
 
     needed = pose.frame_indices[np.union1d(pose.keyframe_indices, positions)]

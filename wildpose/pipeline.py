@@ -18,8 +18,17 @@ from . import __version__
 from .errors import InputError
 from .frontend.base import DepthPrior, MotionMasker, UpdateOperator
 from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, ResidualMotionMasker
-from .io import (Calibration, FileDepthPrior, FrameSource, OutputFolder, PoseResult, Preprocessor,
-                 frames_from_arrays, open_source, write_pose_outputs)
+from .io import (
+    Calibration,
+    FileDepthPrior,
+    FrameSource,
+    OutputFolder,
+    PoseResult,
+    Preprocessor,
+    frames_from_arrays,
+    open_source,
+    write_pose_outputs,
+)
 from .io.config import config_from_mapping
 from .runtime import check_device, logs_above_bars, progress_bar
 from .tracker.config import TrackerConfig

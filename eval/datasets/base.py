@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from eval.metrics.trajectory import associate
 from eval.io import read_tum_file
+from eval.metrics.trajectory import associate
 from wildpose.errors import InputError, MissingInputError
 
 __all__ = ["Sequence", "MissingSequenceError", "attach_masks", "load_tum_layout",

@@ -1,10 +1,26 @@
 """Metrics: trajectories (ATE / RPE), video depth, motion masks."""
 
-from eval.metrics.depth import (DepthEvalConfig, DepthMetrics, align_depth, depth_metrics,
-                                keyframe_depth_scale, valid_mask)
+from eval.metrics.depth import (
+                                DepthEvalConfig,
+                                DepthMetrics,
+                                align_depth,
+                                depth_metrics,
+                                keyframe_depth_scale,
+                                valid_mask,
+)
 from eval.metrics.masks import MaskScores, mask_scores
-from eval.metrics.trajectory import (AteResult, DriftWindow, RpeResult, align_trajectory, associate,
-                                     ate, ate_scale_normalised, drift_profile, rpe, umeyama)
+from eval.metrics.trajectory import (
+                                AteResult,
+                                DriftWindow,
+                                RpeResult,
+                                align_trajectory,
+                                associate,
+                                ate,
+                                ate_scale_normalised,
+                                drift_profile,
+                                rpe,
+                                umeyama,
+)
 
 __all__ = [
     "AteResult", "DepthEvalConfig", "DepthMetrics", "DriftWindow", "MaskScores", "RpeResult",

@@ -30,8 +30,7 @@ from pathlib import Path
 import torch
 
 from wildpose import __version__
-from wildpose.cli.common import HelpFormatter, at_least_two, non_negative_int, positive_float, \
-    positive_int, run_command
+from wildpose.cli.common import HelpFormatter, at_least_two, non_negative_int, positive_float, positive_int, run_command
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,12 +12,22 @@ Typical use::
         write_pose_outputs(tmp, result)                   # result: PoseResult
 """
 
-from .diskmaps import DiskMaps
 from .depth_prior import FileDepthPrior, NoDepthPrior, read_depth_file
+from .diskmaps import DiskMaps
 from .frames import Frame, FrameSelection, FrameSource, frames_from_arrays, open_source, read_image
 from .intrinsics import Calibration, crop_intrinsics, parse_intrinsics, resize_intrinsics, validate
-from .outputs import (OutputFolder, PoseResult, plot_trajectory, read_pose_outputs, read_tum,
-                      save_json, save_npz, save_png, write_pose_outputs, write_tum)
+from .outputs import (
+                      OutputFolder,
+                      PoseResult,
+                      plot_trajectory,
+                      read_pose_outputs,
+                      read_tum,
+                      save_json,
+                      save_npz,
+                      save_png,
+                      write_pose_outputs,
+                      write_tum,
+)
 from .preprocess import Crop, Preprocessor, Scale
 
 __all__ = ["Frame", "FrameSelection", "FrameSource", "open_source", "frames_from_arrays",

@@ -1,8 +1,8 @@
 """Atomic file writing, the one place for it in the toolkit.
 
-:func:`atomic_path` (for writers that want a path: OpenCV, Open3D, numpy) yields a temporary sibling with the same suffix (libraries pick the
-format from it) and renames it onto the target only when the block succeeds, so a crash or
-a full disk never leaves a half-written file in place of a good one.
+:func:`atomic_path` (for writers that want a path: OpenCV, Open3D, numpy) yields a temporary
+sibling with the same suffix (libraries pick the format from it) and renames it onto the
+target only when the block succeeds, so a crash or a full disk never leaves a half-written file in place of a good one.
 """
 
 from __future__ import annotations

@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..errors import InputError, MissingInputError, OutputExistsError
 from .atomic import UMASK, atomic_open
 from .diskmaps import DiskMaps
-from ..errors import InputError, MissingInputError, OutputExistsError
 from .intrinsics import Calibration, resize_intrinsics
 from .preprocess import Preprocessor
 

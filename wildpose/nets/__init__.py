@@ -9,9 +9,17 @@
 - :mod:`.checkpoint`: reading, checking, remapping and writing checkpoints.
 """
 
-from .checkpoint import (MAST3R_KEY_MAP, WILDPOSE_V0_KEY_MAP, CheckpointMismatchError, LoadReport,
-                         load_mast3r_backbone, load_weights, load_wildpose_net, read_checkpoint,
-                         save_checkpoint)
+from .checkpoint import (
+                         MAST3R_KEY_MAP,
+                         WILDPOSE_V0_KEY_MAP,
+                         CheckpointMismatchError,
+                         LoadReport,
+                         load_mast3r_backbone,
+                         load_weights,
+                         load_wildpose_net,
+                         read_checkpoint,
+                         save_checkpoint,
+)
 from .mast3r import MASt3RBackbone, MASt3RConfig
 from .model import WildPoseConfig, WildPoseNet
 from .update import convex_upsample

@@ -15,8 +15,16 @@ import numpy as np
 import torch
 
 from wildpose.synth.config import SceneConfig
-from wildpose.synth.motion import (CameraPath, FixedMotion, IndependentMotion, PushedMotion,
-                                   TransientMotion, camera_path, make_pose, rotation)
+from wildpose.synth.motion import (
+    CameraPath,
+    FixedMotion,
+    IndependentMotion,
+    PushedMotion,
+    TransientMotion,
+    camera_path,
+    make_pose,
+    rotation,
+)
 from wildpose.synth.raycast import Hits, Primitive, Rays, cast, surface
 from wildpose.synth.texture import TextureBank, make_tile
 

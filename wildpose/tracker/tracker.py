@@ -22,9 +22,9 @@ from ..frontend.base import DepthPrior, MotionMasker, UpdateOperator
 from ..geometry.lie import se3_exp, se3_from_matrix, se3_inv, se3_log, se3_mul
 from ..geometry.projective import projective_transform
 from ..io.diskmaps import DiskMaps
+from .blur import blurred_frames, frame_runs, sharpness
 from .config import TrackerConfig
 from .edges import frame_distance, proximity_edges
-from .blur import blurred_frames, frame_runs, sharpness
 from .filler import fill_trajectory
 from .graph import FrameGraph
 from .keyframes import KeyframeStore

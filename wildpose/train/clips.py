@@ -33,10 +33,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..errors import InputError, MissingInputError
+from ..geometry.lie import se3_from_matrix, se3_inv
 from ..io.frames import nearest_timestamps, read_tum_listing
 from ..io.intrinsics import parse_intrinsics
 from ..io.outputs import read_tum
-from ..geometry.lie import se3_from_matrix, se3_inv
 from ..tracker.edges import frame_distance
 
 __all__ = ["RawClip", "Clip", "ClipConfig", "SynthClips", "FolderClips", "sample_frames",

@@ -32,8 +32,8 @@ import torch
 from ..ba import BAConfig
 from ..errors import InputError, OutputExistsError
 from ..frontend.learned import LearnedFrontendConfig, learned_frontend
-from ..nets import MASt3RBackbone, WildPoseConfig, WildPoseNet, save_checkpoint
 from ..io.atomic import atomic_open, atomic_write_text
+from ..nets import MASt3RBackbone, WildPoseConfig, WildPoseNet, save_checkpoint
 from ..runtime import progress_bar
 from .clips import ClipConfig, ClipFeed, make_clip
 from .losses import flow_loss, iteration_weights, mask_loss, pose_loss, residual_loss
