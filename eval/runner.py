@@ -34,7 +34,8 @@ from eval.metrics.masks import MaskScores, mask_scores
 from eval.metrics.trajectory import AteResult, RpeResult, associate, ate, ate_scale_normalised, rpe
 from eval.protocols import Protocol
 from wildpose.errors import InputError, MissingInputError
-from wildpose.io.outputs import OutputFolder, pose_preprocessor, read_pose_outputs
+from wildpose.io.folders import OutputFolder
+from wildpose.io.outputs import pose_preprocessor, read_pose_outputs
 
 log = logging.getLogger(__name__)
 

@@ -58,9 +58,10 @@ sys.path.insert(0, str(ROOT))
 
 from eval.datasets import load  # noqa: E402
 from eval.metrics import DepthEvalConfig, depth_metrics  # noqa: E402
-from videodepth.cvd import CVDConfig, optimize_depth, scale_intrinsics  # noqa: E402
+from videodepth.cvd import CVDConfig, optimize_depth  # noqa: E402
 from videodepth.fusion import chamfer_distance, sample_mesh, tsdf_mesh  # noqa: E402
 from videodepth.metrics import simulate_ba_init, simulate_mono_depth, temporal_consistency  # noqa: E402
+from wildpose.io.intrinsics import intrinsics_for_size  # noqa: E402
 
 PRIOR = ("GT depth at 1/2 res, 15% smooth log-depth warp (correlated over 1/10 of the width), "
          "10% per-frame scale error")
@@ -200,7 +201,7 @@ def evaluate(name: str, args, cfg: CVDConfig, mesh: bool, work: Path) -> dict:
         small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in seq["rgb"]])
         gt_small = np.stack([cv2.resize(g, (wd, hd), interpolation=cv2.INTER_NEAREST) for g in gt])
         static = _down_mask(seq["dynamic"], 2)[:, :hd, :wd] < 0.5
-        K_half = scale_intrinsics(K, gt.shape[1:], (hd, wd))
+        K_half = intrinsics_for_size(K, gt.shape[1:], (hd, wd))
         mesh_cvd = tsdf_mesh(depth, small, r["c2w"], K_half, static)
         mesh_gt = tsdf_mesh(gt_small, small, r["c2w"], K_half, static)
         out["mesh_chamfer_cm"] = 100 * r["metres_per_unit"] * chamfer_distance(

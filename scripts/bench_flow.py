@@ -46,12 +46,12 @@ import numpy as np
 import torch
 
 from wildpose.frontend.classical import DISConfig, DISFlowOperator
+from wildpose.frontend.features import intrinsics_eighth
 from wildpose.frontend.oracle import GroundTruthFlowOperator
 from wildpose.geometry.projective import pixel_grid
 from wildpose.io import FileDepthPrior, open_source, parse_intrinsics
 from wildpose.pipeline import PoseConfig, working_preprocessor
 from wildpose.tracker.keyframes import KeyframeStore
-from wildpose.tracker.tracker import intrinsics_eighth
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 CONF_BINS = (0.0, 0.05, 0.2, 0.4, 0.6, 0.8, 1.01)

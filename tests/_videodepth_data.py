@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from eval.datasets import load
-from videodepth.cvd import scale_intrinsics
+from wildpose.io.intrinsics import intrinsics_for_size
 
 
 def hololens_clip(root, start: int = 0, stride: int = 4, n: int = 12, size=(180, 270)):
@@ -16,5 +16,5 @@ def hololens_clip(root, start: int = 0, stride: int = 4, n: int = 12, size=(180,
     frames = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in seq.frames()])
     gt = np.stack([cv2.resize(seq.depth(i), (w, h), interpolation=cv2.INTER_NEAREST)
                    for i in range(len(seq))])
-    K = scale_intrinsics(seq.intrinsics, seq.image_size, size)
+    K = intrinsics_for_size(seq.intrinsics, seq.image_size, size)
     return frames, gt, seq.gt_c2w, K

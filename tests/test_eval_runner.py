@@ -253,7 +253,8 @@ def test_wildpose_depth_maps_are_brought_back_through_the_working_crop(tmp_path)
 
     from eval.metrics import depth_metrics
     from wildpose.io import Calibration
-    from wildpose.io.outputs import OutputFolder, PoseResult, write_pose_outputs
+    from wildpose.io.folders import OutputFolder
+    from wildpose.io.outputs import PoseResult, write_pose_outputs
     from wildpose.io.preprocess import Preprocessor
 
     n, size = 3, (48, 70)

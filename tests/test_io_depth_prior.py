@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
+from wildpose.contracts import DepthPrior
 from wildpose.errors import InputError, MissingInputError
-from wildpose.frontend.base import DepthPrior
 from wildpose.io import Calibration, FileDepthPrior, NoDepthPrior, Preprocessor, open_source, read_depth_file
 
 SIZE = (60, 80)

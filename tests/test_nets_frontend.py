@@ -11,8 +11,8 @@ import torch
 import torch.nn.functional as F
 
 from wildpose.ba import BAConfig, bundle_adjust
+from wildpose.contracts import DepthPrior, MotionMasker, UpdateOperator
 from wildpose.errors import InputError, MissingInputError
-from wildpose.frontend.base import DepthPrior, MotionMasker, UpdateOperator
 from wildpose.frontend.learned import (
     LearnedFrontendConfig,
     MissingPackageError,

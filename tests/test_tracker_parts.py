@@ -67,7 +67,7 @@ def test_relocate_recognises_a_revisit_that_tracking_cannot_follow(shared_data):
 
 
 def test_motion_mask_keeps_the_moving_region_and_ba_drops_its_border():
-    from wildpose.frontend.base import EdgeUpdate
+    from wildpose.contracts import EdgeUpdate
     from wildpose.frontend.classical import ResidualMotionMasker
     from wildpose.geometry.projective import pixel_grid
 
@@ -201,10 +201,10 @@ def test_anchored_flow_outlasts_a_refresh_from_drifted_geometry():
 
 def test_photometric_error_prefers_the_true_pose_and_refuses_no_overlap():
     # The filler keeps a refined pose only if this error says it beats the interpolation.
+    from wildpose.frontend.features import intrinsics_eighth, thumbnail
     from wildpose.geometry import se3_from_matrix
     from wildpose.geometry.projective import projective_transform
     from wildpose.tracker.filler import photometric_error
-    from wildpose.tracker.tracker import intrinsics_eighth, thumbnail
 
     seq = generate(SceneConfig(height=240, width=320, frames=6, dynamic=0, seed=4))
     K8 = intrinsics_eighth(torch.as_tensor(seq.intrinsics, dtype=torch.float32))

@@ -103,8 +103,9 @@ def test_kitti_switched_at_the_warmup_is_the_full_resolution_run(shared_data):
 
 def test_warmup_keyframes_moving_forward_switch_the_flow_to_full_resolution():
     from wildpose.frontend.classical import DISConfig, DISFlowOperator, ResidualMotionMasker, _gray
+    from wildpose.frontend.features import encode_frame, image_tensor
     from wildpose.tracker.config import TrackerConfig
-    from wildpose.tracker.tracker import Tracker, _to_tensor_image, encode_frame
+    from wildpose.tracker.tracker import Tracker
 
     K = (100.0, 100.0, 64.0, 48.0)
     rng = np.random.default_rng(0)
@@ -113,7 +114,7 @@ def test_warmup_keyframes_moving_forward_switch_the_flow_to_full_resolution():
     def warmed_up(direction, placed_by_corners=True, config=None, dis=None):
         tracker = Tracker(K, (96, 128), DISFlowOperator(dis), ResidualMotionMasker(), config=config)
         for k, image in enumerate(images):
-            feats = encode_frame(tracker.operator, tracker.masker, _to_tensor_image(image), k)
+            feats = encode_frame(tracker.operator, tracker.masker, image_tensor(image), k)
             tracker.store.append(k, k / 30, feats)
         tracker.store.poses = path(direction, n=8).float()
         tracker._warmup_images = list(images)
@@ -128,7 +129,7 @@ def test_warmup_keyframes_moving_forward_switch_the_flow_to_full_resolution():
     assert (car.operator.cfg.downsample, car.operator.cfg.fb_sigma, car.operator._pool) == (1, 2.0, 8)
     # Every warm-up keyframe is encoded again, as a full-resolution run would have encoded it.
     for k, image in enumerate(images):
-        assert torch.equal(car.store.features["gray"][k], torch.from_numpy(_gray(_to_tensor_image(image), 1)))
+        assert torch.equal(car.store.features["gray"][k], torch.from_numpy(_gray(image_tensor(image), 1)))
     assert car.store.features["frame_index"][3] == 3
     assert not car.operator.for_forward_motion()  # once only
 

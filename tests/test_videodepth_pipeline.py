@@ -17,8 +17,9 @@ from videodepth.export import read_depth_png
 from videodepth.metrics import simulate_ba_init
 from videodepth.pipeline import DepthStageConfig, run_depth
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
+from wildpose.io.folders import OutputFolder
 from wildpose.io.intrinsics import Calibration
-from wildpose.io.outputs import OutputFolder, PoseResult, write_pose_outputs
+from wildpose.io.outputs import PoseResult, write_pose_outputs
 from wildpose.io.preprocess import Preprocessor
 
 STRIDE, N = 4, 10

@@ -47,12 +47,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from wildpose.errors import InputError
+from wildpose.io.intrinsics import intrinsics_for_size
 from wildpose.runtime import check_device
 
 from .flow import DISFlow, FlowConfig, FlowProvider, StepFlows, compute_step_flows
 
 __all__ = ["CVDConfig", "CVDResult", "optimize_depth", "align_prior_scale", "half_resolution",
-           "scale_intrinsics"]
+           "depth_windows"]
 
 
 @dataclass
@@ -171,13 +172,6 @@ class CVDResult:
 def half_resolution(height: int, width: int) -> tuple[int, int]:
     """The optimisation resolution (h, w) = (H // 2, W // 2)."""
     return height // 2, width // 2
-
-
-def scale_intrinsics(intrinsics, size_from: tuple[int, int], size_to: tuple[int, int]) -> np.ndarray:
-    """Intrinsics ``[4]`` of an image resized from ``(H, W)`` to ``(h, w)`` (pixel-centre rule)."""
-    fx, fy, cx, cy = np.asarray(intrinsics, dtype=np.float64)
-    sy, sx = size_to[0] / size_from[0], size_to[1] / size_from[1]
-    return np.array([fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5])
 
 
 def align_prior_scale(prior_disp: np.ndarray, ref_disp: np.ndarray,
@@ -541,7 +535,7 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
     return y, u, stats
 
 
-def _windows(n: int, size: int, overlap: int) -> list[tuple[int, int]]:
+def depth_windows(n: int, size: int, overlap: int) -> list[tuple[int, int]]:
     """[start, end) frame ranges covering 0..n-1, consecutive ones sharing ``overlap`` frames."""
     if n <= size:
         return [(0, n)]
@@ -603,7 +597,7 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
         raise InputError(f"intrinsics must be [4] = (fx, fy, cx, cy) with fx, fy > 0, got {intrinsics}")
 
     device = torch.device(cfg.device) if cfg.device else torch.device("cpu")
-    K_half = scale_intrinsics(intrinsics, (H, W), (h, w))
+    K_half = intrinsics_for_size(intrinsics, (H, W), (h, w))
     K = torch.tensor(K_half, dtype=torch.float32, device=device)
     small = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
     gray = torch.from_numpy(small.mean(-1, dtype=np.float32) / 255.0).to(device)
@@ -619,7 +613,7 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
     c2w = c2w.to(device)
 
     provider = flow_provider or DISFlow()
-    windows = _windows(n, cfg.window, cfg.overlap)
+    windows = depth_windows(n, cfg.window, cfg.overlap)
     y_out = torch.zeros(n, h, w, device=device)
     u_out = torch.zeros(n, h, w, device=device)
     w_out = torch.zeros(n, 1, 1, device=device)

@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 from wildpose.errors import InputError, MissingPackageError
 from wildpose.io.atomic import atomic_path, atomic_write_text
 
-from .fusion import PointCloud, _open3d
+from .fusion import PointCloud, import_open3d
 
 __all__ = ["DEPTH_PNG_SCALE", "write_depth_png", "read_depth_png", "write_depth_exr",
            "read_depth_exr", "openexr", "write_depth_npz",
@@ -171,7 +171,7 @@ def write_mesh(path: str | Path, mesh) -> None:
     GLB is written here (glTF 2.0 binary, world coordinates as they are), because Open3D
     0.20's own GLB output cannot be read back.
     """
-    o3d = _open3d()
+    o3d = import_open3d()
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in (".ply", ".obj", ".glb"):

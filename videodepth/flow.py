@@ -16,7 +16,9 @@ import cv2
 import numpy as np
 
 from wildpose.errors import InputError
-from wildpose.frontend.classical import dis_flow
+from wildpose.frontend.dis import create_dis, dis_flow
+from wildpose.frontend.features import grey_u8
+from wildpose.geometry.projective import pixel_grid
 
 __all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "patch_zncc",
            "geometric_flow", "compute_step_flows"]
@@ -36,7 +38,7 @@ class FlowProvider(Protocol):
 class DISFlow:
     """OpenCV DIS optical flow (weight free, CPU) as a :class:`FlowProvider`.
 
-    With an initial flow f0, DIS (:func:`wildpose.frontend.classical.dis_flow`) finds the
+    With an initial flow f0, DIS (:func:`wildpose.frontend.dis.dis_flow`) finds the
     residual r from frame i to frame j warped by f0 (``j'(p) = j(p + f0(p))``), and the flow
     is ``r(p) + f0(p + r(p))``: large camera motions that DIS alone misses become small
     residuals. This is deliberate rather than passing f0 to DIS as its initial flow:
@@ -48,23 +50,16 @@ class DISFlow:
         preset: ``"ultrafast"``, ``"fast"`` or ``"medium"`` (default; the best quality of the three).
     """
 
-    _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
-                "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
-
     def __init__(self, preset: str = "medium") -> None:
-        if preset not in self._PRESETS:
-            raise InputError(f"unknown DIS preset {preset!r}; use one of {sorted(self._PRESETS)}")
-        self._dis = cv2.DISOpticalFlow_create(self._PRESETS[preset])
+        self._dis = create_dis(preset)
 
     def __call__(self, img_i: np.ndarray, img_j: np.ndarray,
                  init: np.ndarray | None = None) -> np.ndarray:
-        gi = cv2.cvtColor(img_i, cv2.COLOR_RGB2GRAY)
-        gj = cv2.cvtColor(img_j, cv2.COLOR_RGB2GRAY)
+        gi, gj = grey_u8(img_i), grey_u8(img_j)
         if init is None:
             return dis_flow(self._dis, gi, gj, None).astype(np.float32, copy=False)
         init = init.astype(np.float32, copy=False)
-        grid = _pixel_grid(*gi.shape)
+        grid = pixel_grid(*gi.shape).numpy()
         res = dis_flow(self._dis, gi, _sample_bilinear(gj, grid + init), None)
         return (res + _sample_bilinear(init, grid + res)).astype(np.float32, copy=False)
 
@@ -124,12 +119,6 @@ class StepFlows:
     bwd_valid: np.ndarray
 
 
-def _pixel_grid(h: int, w: int) -> np.ndarray:
-    # [h, w, 2] float32 (u, v).
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    return np.stack([u, v], -1)
-
-
 def _sample_bilinear(img: np.ndarray, coords: np.ndarray) -> np.ndarray:
     # img [h, w, C], coords [h, w, 2] (u, v); border-replicated bilinear lookup.
     return cv2.remap(img, coords[..., 0], coords[..., 1], cv2.INTER_LINEAR,
@@ -147,7 +136,7 @@ def fb_valid(fwd: np.ndarray, bwd: np.ndarray, thresh: float = 1.0) -> np.ndarra
         ``|fwd(p) + bwd(p + fwd(p))| < thresh``.
     """
     h, w = fwd.shape[:2]
-    target = _pixel_grid(h, w) + fwd
+    target = pixel_grid(h, w).numpy() + fwd
     tu, tv = target[..., 0], target[..., 1]
     back = _sample_bilinear(bwd, target)
     err = np.linalg.norm(fwd + back, axis=-1)
@@ -165,7 +154,7 @@ def patch_zncc(gray_i: np.ndarray, gray_j: np.ndarray, flow: np.ndarray, patch: 
         ``[h, w]`` float32 in [-1, 1]: the correlation of frame i's patch around p with frame
         j warped by the flow (``j(q + flow(q))`` for q in the patch); -1 where a patch is flat.
     """
-    warped = _sample_bilinear(gray_j, _pixel_grid(*gray_i.shape) + flow)
+    warped = _sample_bilinear(gray_j, pixel_grid(*gray_i.shape).numpy() + flow)
 
     def box(x: np.ndarray) -> np.ndarray:
         return cv2.boxFilter(x, -1, (patch, patch), borderType=cv2.BORDER_REFLECT)
@@ -186,7 +175,7 @@ def geometric_flow(disp: np.ndarray, T_ji: np.ndarray, intrinsics: np.ndarray) -
         intrinsics: ``[4]`` of the ``h x w`` maps.
     """
     fx, fy, cx, cy = intrinsics
-    grid = _pixel_grid(*disp.shape)
+    grid = pixel_grid(*disp.shape).numpy()
     ray = np.stack([(grid[..., 0] - cx) / fx, (grid[..., 1] - cy) / fy,
                     np.ones(disp.shape, np.float32)], -1)
     pts = ray @ T_ji[:3, :3].T.astype(np.float32) + T_ji[:3, 3].astype(np.float32) * disp[..., None]
@@ -213,7 +202,7 @@ def compute_step_flows(frames: np.ndarray, provider: FlowProvider, config: FlowC
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise InputError(f"flow frames must be [N, h, w, 3] uint8, got {frames.shape} {frames.dtype}")
     n = frames.shape[0]
-    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 for f in frames]
+    gray = [grey_u8(f).astype(np.float32) / 255.0 for f in frames]
     if guide is not None:
         disp, c2w, K = guide
         w2c = np.linalg.inv(c2w)

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from wildpose.errors import InputError
 
 __all__ = ["FusionConfig", "PointCloud", "consistent_mask", "fuse_points", "voxel_downsample",
-           "remove_outliers", "tsdf_mesh", "sample_mesh", "chamfer_distance", "scene_depth"]
+           "remove_outliers", "import_open3d", "tsdf_mesh", "sample_mesh", "chamfer_distance", "scene_depth"]
 
 
 @dataclass
@@ -209,7 +209,8 @@ def fuse_points(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
     return PointCloud(points[ok], colors[ok])
 
 
-def _open3d():
+def import_open3d():
+    """The optional Open3D module, or an ImportError that says how to install it."""
     try:
         import open3d as o3d
     except ImportError as e:  # optional dependency (extra "mesh")
@@ -228,7 +229,7 @@ def tsdf_mesh(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
     Returns:
         ``open3d.geometry.TriangleMesh`` with vertex colours, in world coordinates.
     """
-    o3d = _open3d()
+    o3d = import_open3d()
     cfg = config or FusionConfig()
     depth = np.asarray(depth, np.float32)
     c2w = np.asarray(c2w, np.float64)
@@ -266,7 +267,7 @@ def tsdf_mesh(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
 
 def sample_mesh(mesh, n_points: int = 50000, seed: int = 0) -> np.ndarray:
     """``[n_points, 3]`` points uniformly sampled on an Open3D mesh's surface."""
-    o3d = _open3d()
+    o3d = import_open3d()
     if len(mesh.triangles) == 0:
         raise InputError("mesh has no triangles")
     o3d.utility.random.seed(seed)

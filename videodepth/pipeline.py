@@ -23,11 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
-import tempfile
 import time
-import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -38,12 +34,13 @@ from scipy import ndimage
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
 from wildpose.io.atomic import atomic_path, atomic_write_text
 from wildpose.io.config import config_from_mapping
+from wildpose.io.folders import FolderUpdate, OutputFolder
 from wildpose.io.frames import FrameSource
-from wildpose.io.outputs import OutputFolder
+from wildpose.io.intrinsics import intrinsics_for_size
 from wildpose.pipeline import PoseConfig, run_pose
 from wildpose.runtime import progress_bar
 
-from .cvd import CVDConfig, _windows, align_prior_scale, optimize_depth, scale_intrinsics
+from .cvd import CVDConfig, align_prior_scale, depth_windows, optimize_depth
 from .export import (
     openexr,
     write_colmap_text,
@@ -236,28 +233,24 @@ def depth_stage_frames(rgb: np.ndarray, intrinsics, pre) -> tuple[np.ndarray, np
     if size == (h, w):
         return rgb, np.asarray(intrinsics, np.float64)
     frames = np.stack([cv2.resize(f, size[::-1], interpolation=cv2.INTER_AREA) for f in rgb])
-    return frames, scale_intrinsics(intrinsics, (h, w), size)
+    return frames, intrinsics_for_size(intrinsics, (h, w), size)
 
 
 def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: np.ndarray
                      ) -> tuple[np.ndarray, float]:
     """Depth prior files -> disparity [M, h, w] of the frames at ``positions`` (``ba_init``:
     theirs) in the poses' scale, and the scale used (from the keyframes)."""
-    import torch
-
     from wildpose.io.depth_prior import FileDepthPrior
 
     needed = pose.frame_indices[np.union1d(pose.keyframe_indices, positions)]
     source = recorded_source(pose, required=False)  # a TUM prior is matched by its timestamps
     prior = FileDepthPrior(folder, pre, source=source, scale=scale, frames=needed)
-    dummy = torch.zeros(1)
 
     def disparity(position: int) -> np.ndarray:
         f = int(pose.frame_indices[position])
-        d = prior.depth(f, dummy)
+        d = prior.depth_map(f)
         if d is None:
             raise InputError(f"depth prior folder {folder} has no map for frame {f}")
-        d = d.numpy()
         with np.errstate(divide="ignore"):
             return np.where(d > 0, 1.0 / np.maximum(d, 1e-12), 0.0).astype(np.float32)
 
@@ -272,27 +265,6 @@ def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: n
     # Pixels without a prior take the BA-propagated disparity.
     fill = np.stack([cv2.resize(b, disp.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for b in ba_init])
     return np.where(disp > 0, disp, fill), s
-
-
-# ----------------------------------------------------------------------------- outputs
-def _move_into(tmp: Path, folder: Path) -> None:
-    """Move every entry of ``tmp`` into ``folder``, replacing same-named entries, then remove
-    the depth outputs of an earlier run that this one did not write (a mesh, an export), so
-    the folder holds one run's results only."""
-    written = {entry.name for entry in tmp.iterdir()}
-    for entry in sorted(tmp.iterdir()):
-        dst = folder / entry.name
-        if dst.is_dir():
-            old = dst.with_name(f".{dst.name}.old-{uuid.uuid4().hex[:8]}")
-            os.rename(dst, old)
-            os.rename(entry, dst)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(entry, dst)
-    for name in DEPTH_OUTPUTS:
-        stale = folder / name
-        if name not in written and (stale.exists() or stale.is_symlink()):
-            shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
 
 
 def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | None = None,
@@ -339,7 +311,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     rgb = _read_frames(pose, frames, pre, sel)
     n = len(rgb)
     h8, w8 = pose.static_prob.shape[1:]
-    K8 = scale_intrinsics(pose.intrinsics, pose.image_size, (h8, w8))
+    K8 = intrinsics_for_size(pose.intrinsics, pose.image_size, (h8, w8))
     ba_init = propagate_keyframe_disparity(pose.keyframe_disps, pose.keyframe_indices, pose.c2w,
                                            K8, positions=sel)
     prior_scale = None
@@ -350,7 +322,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     t_read = time.perf_counter() - t0
 
     total = cfg.cvd.stage1_iters + cfg.cvd.stage2_iters
-    with progress_bar(progress, total * len(_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
+    with progress_bar(progress, total * len(depth_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
               "consistent depth") as bar:
         rgb_d, K_d = depth_stage_frames(rgb, pose.intrinsics, pre)
         res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cfg.cvd,
@@ -363,9 +335,8 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     names = [f"{int(f):06d}" for f in frame_indices]
 
     t1 = time.perf_counter()
-    tmp = Path(tempfile.mkdtemp(prefix=".depth-partial-", dir=folder))
     summary: dict = {}
-    try:
+    with FolderUpdate(folder, DEPTH_OUTPUTS, prefix=".depth-partial-") as tmp:
         with progress_bar(progress, 4, "fusion and export") as bar:
             write_depth_npz(tmp / "depth.npz", depth, unc, frame_indices, Kd,
                             res.init_depth if cfg.save_init else None)
@@ -416,9 +387,6 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
             "config": asdict(cfg),
         }
         atomic_write_text(tmp / "depth_run.json", json.dumps(summary, indent=2, default=str))
-        _move_into(tmp, folder)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return summary
 
 

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 
 from . import __version__
+from .contracts import DepthPrior, MotionMasker, UpdateOperator
 from .errors import InputError
-from .frontend.base import DepthPrior, MotionMasker, UpdateOperator
 from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, ResidualMotionMasker
 from .io import (
     Calibration,

@@ -17,7 +17,7 @@ import torch
 
 from wildpose import __version__
 from wildpose.cli.common import HelpFormatter, at_least_two, non_negative_int, positive_float, positive_int, run_command
-from wildpose.io.outputs import OutputFolder
+from wildpose.io.folders import OutputFolder
 from wildpose.synth.composite import composite, load_posed_rgbd
 from wildpose.synth.config import LAYOUTS, PhotometricConfig, SceneConfig
 from wildpose.synth.motion import CAMERA_MOTIONS

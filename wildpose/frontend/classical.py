@@ -24,16 +24,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..contracts import EdgeUpdate, Features, MotionMasker, UpdateOperator
 from ..geometry.projective import pixel_grid
-from .base import EdgeUpdate, Features, MotionMasker, UpdateOperator
+from .dis import check_preset, create_dis, dis_flow, flow_magnitude
+from .features import grey
 
-__all__ = ["DISConfig", "DISFlowOperator", "MaskConfig", "ResidualMotionMasker", "dis_flow",
-           "flow_magnitude"]
-
-_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
-            "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
-
+__all__ = ["DISConfig", "DISFlowOperator", "MaskConfig", "ResidualMotionMasker", "match_exposure"]
 
 @dataclass
 class DISConfig:
@@ -89,19 +85,8 @@ class DISConfig:
 
 def _gray(image: Tensor, factor: int) -> np.ndarray:
     """[3, H, W] float in [0, 1] -> [H/factor, W/factor] uint8 grey (area averaged)."""
-    g = (0.299 * image[0] + 0.587 * image[1] + 0.114 * image[2])[None, None]
-    g = F.avg_pool2d(g, factor)[0, 0]
+    g = F.avg_pool2d(grey(image)[None, None], factor)[0, 0]
     return (g.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
-
-
-def dis_flow(dis, src: np.ndarray, dst: np.ndarray, init: np.ndarray | None) -> np.ndarray:
-    """Flow [H, W, 2] float32 from grey image ``src`` to ``dst`` (uint8 [H, W])."""
-    # OpenCV 4 needs the initial flow switched on; OpenCV 5 uses any flow passed in.
-    if hasattr(dis, "setUseInitialFlow"):
-        dis.setUseInitialFlow(init is not None)
-    if init is None:
-        return dis.calc(src, dst, None)
-    return dis.calc(src, dst, np.ascontiguousarray(init, dtype=np.float32))
 
 
 def match_exposure(src: np.ndarray, dst: np.ndarray, flow: np.ndarray) -> np.ndarray:
@@ -127,16 +112,10 @@ def match_exposure(src: np.ndarray, dst: np.ndarray, flow: np.ndarray) -> np.nda
 @functools.lru_cache(maxsize=8)
 def _pixel_maps(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     """x and y coordinates [h, w] float32 of every pixel (read-only, shared)."""
-    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    grid = pixel_grid(h, w).numpy()
+    gx, gy = np.ascontiguousarray(grid[..., 0]), np.ascontiguousarray(grid[..., 1])
     gx.flags.writeable = gy.flags.writeable = False
     return gx, gy
-
-
-def flow_magnitude(flow: np.ndarray) -> np.ndarray:
-    """|flow| [H, W] of a flow [H, W, 2]; the same values as ``np.linalg.norm(flow, axis=-1)``
-    at a tenth of its cost."""
-    u, v = flow[..., 0], flow[..., 1]
-    return np.sqrt(u * u + v * v)
 
 
 class DISFlowOperator(UpdateOperator):
@@ -144,8 +123,7 @@ class DISFlowOperator(UpdateOperator):
 
     def __init__(self, config: DISConfig | None = None):
         self.cfg = config or DISConfig()
-        if self.cfg.preset not in _PRESETS:
-            raise ValueError(f"unknown DIS preset {self.cfg.preset!r}; choose {sorted(_PRESETS)}")
+        check_preset(self.cfg.preset)
         for name in ("downsample", "forward_downsample"):
             value = getattr(self.cfg, name)
             if value not in (1, 2, 4) and not (name == "forward_downsample" and value is None):
@@ -159,7 +137,7 @@ class DISFlowOperator(UpdateOperator):
     def _dis(self):
         """This thread's DIS instance (they keep per-call state, so threads cannot share one)."""
         if not hasattr(self._local, "dis"):
-            self._local.dis = cv2.DISOpticalFlow_create(_PRESETS[self.cfg.preset])
+            self._local.dis = create_dis(self.cfg.preset)
         return self._local.dis
 
     def for_forward_motion(self) -> bool:

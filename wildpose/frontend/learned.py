@@ -1,4 +1,4 @@
-"""The learned frontend of WildPose behind the contracts of :mod:`wildpose.frontend.base`.
+"""The learned frontend of WildPose behind the contracts of :mod:`wildpose.contracts`.
 
 - :class:`LearnedUpdateOperator`: MASt3R encoder tokens -> flow / context adapters ->
   correlation pyramid -> DROID-style ConvGRU update (target, confidence, damping, upmask);
@@ -34,13 +34,13 @@ import torch.nn.functional as F
 import torch.utils.checkpoint
 from torch import Tensor
 
+from ..contracts import DepthPrior, EdgeUpdate, Features, MotionMasker, UpdateOperator
 from ..errors import InputError, MissingInputError, MissingPackageError
 from ..nets.checkpoint import CheckpointMismatchError, load_mast3r_backbone, load_wildpose_net
 from ..nets.corr import build_corr_pyramid, lookup_corr_features, lookup_corr_pyramid, pool_features
 from ..nets.mast3r import MASt3RBackbone
 from ..nets.model import WildPoseNet
 from ..nets.update import motion_features
-from .base import DepthPrior, EdgeUpdate, Features, MotionMasker, UpdateOperator
 
 __all__ = ["LearnedFrontendConfig", "MASt3RFeatures", "LearnedUpdateOperator",
            "LearnedMotionMasker", "MoGe2DepthPrior", "MissingPackageError", "moge_missing",

@@ -13,10 +13,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..contracts import EdgeUpdate, Features, UpdateOperator
 from ..geometry.lie import se3_from_matrix, se3_inv
 from ..geometry.projective import projective_transform
-from ..tracker.tracker import intrinsics_eighth, prior_disparity
-from .base import EdgeUpdate, Features, UpdateOperator
+from .features import intrinsics_eighth, prior_disparity
 
 __all__ = ["GroundTruthFlowOperator"]
 
@@ -27,7 +27,7 @@ class GroundTruthFlowOperator(UpdateOperator):
     Args:
         c2w: {input frame index: [4, 4] camera-to-world} ground-truth poses (any scale).
         disparity: {input frame index: [h, w]} ground-truth 1/8-res disparity in the same
-            scale (0 where unknown; e.g. :func:`wildpose.tracker.tracker.prior_disparity`
+            scale (0 where unknown; e.g. :func:`wildpose.frontend.features.prior_disparity`
             of sensor depth).
         intrinsics: [4] (fx, fy, cx, cy) at 1/8 of the working resolution.
         noise_px: standard deviation of Gaussian noise added to each target coordinate, in

@@ -14,10 +14,10 @@ Typical use::
 
 from .depth_prior import FileDepthPrior, NoDepthPrior, read_depth_file
 from .diskmaps import DiskMaps
+from .folders import FolderUpdate, OutputFolder
 from .frames import Frame, FrameSelection, FrameSource, frames_from_arrays, open_source, read_image
 from .intrinsics import Calibration, crop_intrinsics, parse_intrinsics, resize_intrinsics, validate
 from .outputs import (
-                      OutputFolder,
                       PoseResult,
                       plot_trajectory,
                       read_pose_outputs,
@@ -33,6 +33,6 @@ from .preprocess import Crop, Preprocessor, Scale
 __all__ = ["Frame", "FrameSelection", "FrameSource", "open_source", "frames_from_arrays",
            "read_image", "Calibration", "parse_intrinsics", "validate", "resize_intrinsics",
            "crop_intrinsics", "Preprocessor", "Scale", "Crop", "FileDepthPrior", "NoDepthPrior",
-           "read_depth_file", "OutputFolder", "PoseResult", "write_pose_outputs",
+           "read_depth_file", "OutputFolder", "FolderUpdate", "PoseResult", "write_pose_outputs",
            "read_pose_outputs", "write_tum", "read_tum", "save_npz", "save_png", "save_json",
            "plot_trajectory", "DiskMaps"]

@@ -41,8 +41,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..contracts import DepthPrior
 from ..errors import InputError, MissingInputError
-from ..frontend.base import DepthPrior
 from .frames import FrameSource, nearest_timestamps, read_tum_listing
 from .preprocess import Preprocessor
 
@@ -137,11 +137,16 @@ class FileDepthPrior(DepthPrior):
     def depth(self, frame_index: int, image: Tensor) -> Tensor | None:
         """Depth [h, w] float32 metres at the working resolution on ``image``'s device, or
         None when frame ``frame_index`` has no file."""
+        depth = self.depth_map(frame_index)
+        return None if depth is None else torch.from_numpy(depth).to(image.device)
+
+    def depth_map(self, frame_index: int) -> np.ndarray | None:
+        """Depth [h, w] float32 metres at the working resolution, or None when frame
+        ``frame_index`` has no file: :meth:`depth` for callers without a working image."""
         path = self.files.get(int(frame_index))
         if path is None:
             return None
-        depth = self._read(path)
-        return torch.from_numpy(self.preprocessor.depth(depth)).to(image.device)
+        return self.preprocessor.depth(self._read(path))
 
     def describe(self) -> dict[str, Any]:
         """A JSON-ready description (for run.json): kind ("files" or "tum"), path, the scale

@@ -31,11 +31,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 import yaml
 
 from ..errors import InputError, MissingInputError
 
-__all__ = ["Calibration", "parse_intrinsics", "validate", "resize_intrinsics",
+__all__ = ["Calibration", "parse_intrinsics", "validate", "resize_intrinsics", "intrinsics_for_size",
            "crop_intrinsics"]
 
 # Coefficient counts that cv2.initUndistortRectifyMap accepts.
@@ -136,13 +137,24 @@ def validate(calib: Calibration, image_size: tuple[int, int]) -> Calibration:
     return Calibration(calib.intrinsics, calib.distortion, (h, w))
 
 
-def resize_intrinsics(intrinsics, sx: float, sy: float | None = None) -> np.ndarray:
+def resize_intrinsics(intrinsics, sx: float, sy: float | None = None):
     """Intrinsics [..., 4] of an image resized by ``sx`` along u and ``sy`` (default ``sx``)
     along v, for resizers that map pixel centres as ``u' = (u + 0.5) * s - 0.5`` (OpenCV's
-    cv2.resize, torch ``align_corners=False``)."""
+    cv2.resize, torch ``align_corners=False``). A torch tensor stays a tensor of its dtype;
+    anything else becomes a float64 array."""
     sy = sx if sy is None else sy
-    fx, fy, cx, cy = np.moveaxis(np.asarray(intrinsics, dtype=np.float64), -1, 0)
-    return np.stack([fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5], -1)
+    if isinstance(intrinsics, torch.Tensor):
+        fx, fy, cx, cy = intrinsics.unbind(-1)
+        stack = torch.stack
+    else:
+        fx, fy, cx, cy = np.moveaxis(np.asarray(intrinsics, dtype=np.float64), -1, 0)
+        stack = np.stack
+    return stack([fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5], -1)
+
+
+def intrinsics_for_size(intrinsics, size_from: tuple[int, int], size_to: tuple[int, int]):
+    """:func:`resize_intrinsics` of an image resized from ``(H, W)`` to ``(h, w)``."""
+    return resize_intrinsics(intrinsics, size_to[1] / size_from[1], size_to[0] / size_from[0])
 
 
 def crop_intrinsics(intrinsics, top: int, left: int) -> np.ndarray:

@@ -1,8 +1,8 @@
 """Writers (and readers) of the pose stage's output folder (docs/formats.md).
 
 Every file is written to a temporary name in its destination folder and renamed into place,
-so a crash never leaves a truncated file; :class:`OutputFolder` builds a whole output folder
-under a temporary sibling name and renames it into place only when complete.
+so a crash never leaves a truncated file; whole folders are built by
+:mod:`wildpose.io.folders`.
 """
 
 from __future__ import annotations
@@ -10,13 +10,8 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
-import re
-import shutil
-import tempfile
-import uuid
 import zipfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -25,107 +20,17 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..errors import InputError, MissingInputError, OutputExistsError
-from .atomic import UMASK, atomic_open
+from ..errors import InputError, MissingInputError
+from .atomic import atomic_open
 from .diskmaps import DiskMaps
 from .intrinsics import Calibration, resize_intrinsics
 from .preprocess import Preprocessor
 
-__all__ = ["OutputFolder", "PoseResult", "write_pose_outputs", "read_pose_outputs",
+__all__ = ["PoseResult", "write_pose_outputs", "read_pose_outputs",
            "pose_preprocessor", "write_tum", "read_tum", "save_npz", "save_png", "save_json", "plot_trajectory"]
 
 # The tracker's maps are at 1/8 of the working resolution (docs/conventions.md).
 LOWRES_FACTOR = 8
-
-
-class OutputFolder:
-    """Context manager that builds an output folder atomically.
-
-    ``with OutputFolder(path) as tmp:`` yields a fresh temporary folder beside ``path``
-    (``.{name}.partial-{pid}-*``) to write into. On success it is renamed to ``path``; on an
-    exception it is deleted and any previous ``path`` is left untouched. Temporary folders
-    that a killed run left behind (their process is gone) are removed on the next entry.
-
-    An existing ``path`` raises OutputExistsError on entry unless ``overwrite``; with
-    ``overwrite`` the old folder is replaced only once the new one is complete, and only if
-    it is empty or holds ``marker`` (the file every output of its kind has), so that a
-    mistyped ``--out`` cannot wipe an unrelated folder. A ``path`` that is, or holds, one
-    of ``inputs`` is always refused.
-    """
-
-    def __init__(self, path: str | Path, overwrite: bool = False, *, marker: str | None = None,
-                 inputs: Iterable[str | Path] = ()):
-        self.path = Path(os.path.abspath(path))  # "." and "dir/.." have no name to build on
-        self.overwrite = overwrite
-        self.marker = marker
-        self.inputs = [Path(p) for p in inputs if p is not None]
-        self._tmp: Path | None = None
-
-    def check(self) -> None:
-        """Raise OutputExistsError now if entering would: call it before long work."""
-        if not self.path.exists():
-            return
-        if not self.path.is_dir():
-            raise OutputExistsError(f"output {self.path} exists and is not a folder")
-        target = self.path.resolve()
-        for src in self.inputs:
-            if src.exists() and (src.resolve() == target or target in src.resolve().parents):
-                raise OutputExistsError(f"output folder {self.path} holds the input {src}; "
-                                        "choose an output folder outside the input")
-        if not self.overwrite:
-            raise OutputExistsError(f"output folder {self.path} exists; choose another path "
-                                    "or replace it with --overwrite")
-        if self.marker and not (self.path / self.marker).exists() and any(self.path.iterdir()):
-            raise OutputExistsError(f"output folder {self.path} is not empty and holds no "
-                                    f"{self.marker}, so it is not an earlier output; it is "
-                                    "left alone: choose another path or remove it yourself")
-
-    def __enter__(self) -> Path:
-        self.check()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._remove_abandoned()
-        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-{os.getpid()}-",
-                                          dir=self.path.parent))
-        os.chmod(self._tmp, 0o777 & ~UMASK)  # mkdtemp creates 0700; give the usual permissions
-        return self._tmp
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        tmp, self._tmp = self._tmp, None
-        if exc_type is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
-            return False
-        if not self.path.exists():
-            os.rename(tmp, self.path)
-            return False
-        # Move the old folder aside first: renaming onto a non-empty folder is not possible.
-        old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-        os.rename(self.path, old)
-        try:
-            os.rename(tmp, self.path)
-        except BaseException:
-            os.rename(old, self.path)
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        shutil.rmtree(old, ignore_errors=True)
-        return False
-
-    def _remove_abandoned(self) -> None:
-        """Delete this path's temporary siblings whose process no longer runs (SIGKILL)."""
-        pattern = re.compile(rf"^\.{re.escape(self.path.name)}\.(partial|old)-(\d+)-\w+$")
-        for entry in self.path.parent.iterdir():
-            m = pattern.match(entry.name)
-            if m and entry.is_dir() and not _process_alive(int(m.group(2))):
-                shutil.rmtree(entry, ignore_errors=True)
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
 
 
 def save_npz(path: str | Path, **arrays) -> None:
@@ -367,7 +272,7 @@ class PoseResult:
 
 def write_pose_outputs(folder: str | Path, result: PoseResult) -> None:
     """Writes every pose-stage file of docs/formats.md into the existing ``folder`` (usually
-    the temporary folder of an :class:`OutputFolder`)."""
+    the temporary folder of an :class:`~wildpose.io.folders.OutputFolder`)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise MissingInputError(f"output folder {folder} does not exist")

@@ -21,7 +21,7 @@ from wildpose.errors import InputError, MissingInputError
 from wildpose.synth.config import SceneConfig
 from wildpose.synth.motion import CameraPath, make_pose
 from wildpose.synth.raycast import Rays
-from wildpose.synth.scene import Scene, _draw_objects, _Placement, calibrate_coverage
+from wildpose.synth.scene import Placement, Scene, calibrate_coverage, draw_objects
 from wildpose.synth.sequence import SynthSequence, fill_depth, render_frames, summarize
 from wildpose.synth.texture import TextureBank
 
@@ -159,9 +159,9 @@ def composite(background_rgb: np.ndarray, background_depth: np.ndarray, c2w: np.
     if times.shape != (n,) or np.any(np.diff(times) <= 0):
         raise InputError(f"timestamps must be [N={n}] and increasing")
     path = recorded_path(c2w, times)
-    place = _Placement(c2w, times, intr, (h, w), _depth_probe(depth), None)
+    place = Placement(c2w, times, intr, (h, w), _depth_probe(depth), None)
     tiles, tile_m = [], []
-    objects = _draw_objects(cfg, place, None, path, tiles, tile_m)
+    objects = draw_objects(cfg, place, None, path, tiles, tile_m)
     if not objects:
         raise InputError("composite: no object could be placed clear of the camera path")
     scene = Scene(None, objects, TextureBank.build(tiles, tile_m), intr, h, w, cfg.texture_blur_px)

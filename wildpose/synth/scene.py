@@ -264,7 +264,7 @@ def _half_height(kind: str, size: np.ndarray) -> float:
 
 
 @dataclass
-class _Placement:
+class Placement:
     """What object placement needs to know of the scene and camera."""
 
     cam: np.ndarray  # [N, 4, 4] camera poses at the frame times
@@ -275,7 +275,7 @@ class _Placement:
     bounds: np.ndarray | None  # [3] half extents of the room (None = unbounded)
 
 
-def _clear(motion, radius: float, place: _Placement) -> bool:
+def _clear(motion, radius: float, place: Placement) -> bool:
     """True when the object stays clear of every camera centre (and inside the room)."""
     ts = np.linspace(place.times[0], place.times[-1], 48)
     centres = np.stack([motion.pose(t)[:3, 3] for t in ts])
@@ -296,7 +296,7 @@ def _clear(motion, radius: float, place: _Placement) -> bool:
     return True
 
 
-def _anchor(rng: np.random.Generator, place: _Placement, near: float, far: float):
+def _anchor(rng: np.random.Generator, place: Placement, near: float, far: float):
     """A point seen near the image centre of a random frame, at ``near..far`` of the scene
     depth along that ray. Returns (point [3], distance to that camera)."""
     h, w = place.size
@@ -308,7 +308,7 @@ def _anchor(rng: np.random.Generator, place: _Placement, near: float, far: float
     return place.cam[k, :3, :3] @ (ray * depth) + place.cam[k, :3, 3], depth
 
 
-def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: _Placement,
+def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: Placement,
                  floor_y: float | None, camera: CameraPath | None, slot: int,
                  tries: int = 40) -> tuple[SceneObject, np.ndarray, float] | None:
     """Draws one object of a role, retrying until it stays clear of the camera.
@@ -452,15 +452,15 @@ def build_scene(cfg: SceneConfig) -> tuple[Scene, CameraPath]:
         ray = Rays.from_pixels(torch.tensor([[u], [v]]), intr)
         return float(cast(ray, cam[k], intr, [layout], [np.eye(4)]).t[0])
 
-    place = _Placement(cam, times, intr, (cfg.height, cfg.width), depth_along, half)
-    objects = _draw_objects(cfg, place, floor_y, path, tiles, tile_m)
+    place = Placement(cam, times, intr, (cfg.height, cfg.width), depth_along, half)
+    objects = draw_objects(cfg, place, floor_y, path, tiles, tile_m)
     scene = Scene(layout, objects, TextureBank.build(tiles, tile_m), intr, cfg.height,
                   cfg.width, cfg.texture_blur_px)
     calibrate_coverage(scene, cfg, place)
     return scene, path
 
 
-def _draw_objects(cfg: SceneConfig, place: _Placement, floor_y: float | None,
+def draw_objects(cfg: SceneConfig, place: Placement, floor_y: float | None,
                   camera: CameraPath | None, tiles: list, tile_m: list) -> list[SceneObject]:
     """Draws all objects of a config; appends their textures to ``tiles``/``tile_m``."""
     rng = _rng(cfg.seed, 2)
@@ -478,7 +478,7 @@ def _draw_objects(cfg: SceneConfig, place: _Placement, floor_y: float | None,
     return objects
 
 
-def dynamic_coverage(scene: Scene, place: _Placement, cfg: SceneConfig, samples: int = 8) -> float:
+def dynamic_coverage(scene: Scene, place: Placement, cfg: SceneConfig, samples: int = 8) -> float:
     """Mean fraction of the image covered by the independently moving objects (coarse)."""
     rays, intr, _ = _coarse(cfg, place.intrinsics, rows=32)
     dyn = torch.tensor([k + 1 for k, o in enumerate(scene.objects) if o.role == "dynamic"])
@@ -490,7 +490,7 @@ def dynamic_coverage(scene: Scene, place: _Placement, cfg: SceneConfig, samples:
     return float(np.mean(fracs))
 
 
-def calibrate_coverage(scene: Scene, cfg: SceneConfig, place: _Placement) -> None:
+def calibrate_coverage(scene: Scene, cfg: SceneConfig, place: Placement) -> None:
     """Rescales the independently moving objects towards ``cfg.coverage`` (in place),
     never closer to the camera than the keep-out distance."""
     dyn = [o for o in scene.objects if o.role == "dynamic"]

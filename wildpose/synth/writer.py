@@ -24,7 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from wildpose.io.outputs import OutputFolder, tum_lines
+from wildpose.io.folders import OutputFolder
+from wildpose.io.outputs import tum_lines
 from wildpose.synth.sequence import SynthSequence
 
 DEPTH_SCALE = 5000.0

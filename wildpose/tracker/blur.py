@@ -12,6 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..frontend.features import grey_u8
+
 
 def sharpness(image: np.ndarray) -> float:
     """Variance of the Laplacian of an RGB (or grey) uint8 image [H, W, 3] (or [H, W]).
@@ -20,7 +22,7 @@ def sharpness(image: np.ndarray) -> float:
     with it; it also depends on the scene's texture, hence :func:`blurred_frames` compares
     each frame with its neighbours, not with a constant.
     """
-    grey = image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    grey = image if image.ndim == 2 else grey_u8(image)
     return float(cv2.Laplacian(grey.astype(np.float32), cv2.CV_32F).var())
 
 

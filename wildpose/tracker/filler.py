@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..ba import bundle_adjust
+from ..frontend.features import encode_frame, image_tensor
 from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul, se3_to_matrix
 from ..geometry.projective import pixel_grid, projective_transform
 from ..io.diskmaps import DiskMaps
@@ -134,8 +135,6 @@ def _keyframe_static(tracker) -> np.ndarray:
 
 
 def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
-    from .tracker import _to_tensor_image, encode_frame
-
     store, cfg = tracker.store, tracker.cfg
     nk = len(store)
     # Neighbouring keyframes of each frame (by input index).
@@ -160,7 +159,7 @@ def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
     poses = torch.cat([store.poses[used], init])
     disps = torch.cat([store.disps[used], torch.ones(nbatch, tracker.h, tracker.w)])
 
-    feats = [encode_frame(tracker.operator, tracker.masker, _to_tensor_image(img), f)
+    feats = [encode_frame(tracker.operator, tracker.masker, image_tensor(img), f)
              for f, _, img in batch]
     src = [k for ks in nb for k in ks]
     dst = [b for b, ks in enumerate(nb) for _ in ks]

@@ -34,7 +34,7 @@ class KeyframeStore:
     poses [n, 7] world-to-camera SE3, disps [n, h, w], prior [n, h, w] (prior disparity,
     0 = none), frame_index [n] (index in the input), timestamp [n]; features: name -> list
     of per-frame tensors (the frontend's ``encode`` outputs plus ``"frame_index"`` and
-    ``"thumb"``, see :func:`~wildpose.tracker.tracker.encode_frame`).
+    ``"thumb"``, see :func:`~wildpose.frontend.features.encode_frame`).
     """
 
     def __init__(self, h: int, w: int, intrinsics8: Tensor, dtype=torch.float32, device="cpu"):

@@ -5,7 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..frontend.classical import flow_magnitude
+from ..frontend.dis import create_dis, flow_magnitude
+from ..frontend.features import grey_u8
 
 
 class MotionFilter:
@@ -14,13 +15,13 @@ class MotionFilter:
 
     def __init__(self, thresh: float):
         self.thresh = thresh
-        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        self._dis = create_dis("ultrafast")
         self._last: np.ndarray | None = None
         self.last_motion = 0.0
 
     @staticmethod
     def _small(image: np.ndarray) -> np.ndarray:
-        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        gray = grey_u8(image)
         return cv2.resize(gray, (image.shape[1] // 4, image.shape[0] // 4), interpolation=cv2.INTER_AREA)
 
     def check(self, image: np.ndarray) -> bool:

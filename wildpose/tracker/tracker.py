@@ -14,11 +14,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from ..ba import BAConfig, bundle_adjust
-from ..frontend.base import DepthPrior, MotionMasker, UpdateOperator
+from ..contracts import DepthPrior, MotionMasker, UpdateOperator
+from ..frontend.features import encode_frame, image_tensor, intrinsics_eighth, prior_disparity
 from ..geometry.lie import se3_exp, se3_from_matrix, se3_inv, se3_log, se3_mul
 from ..geometry.projective import projective_transform
 from ..io.diskmaps import DiskMaps
@@ -55,12 +55,6 @@ class TrackResult:
     timings: dict = field(default_factory=dict)
 
 
-def intrinsics_eighth(intrinsics: Tensor) -> Tensor:
-    """Intrinsics [4] of the 1/8-resolution maps (pixel-centre convention)."""
-    fx, fy, cx, cy = intrinsics.unbind(-1)
-    return torch.stack([fx / 8, fy / 8, (cx + 0.5) / 8 - 0.5, (cy + 0.5) / 8 - 0.5])
-
-
 def constant_velocity(pose_a: Tensor, pose_b: Tensor, frame_a: int, frame_b: int,
                       frame_new: int) -> Tensor:
     """Pose [7] (w2c) of frame ``frame_new`` continuing the motion from ``pose_a`` (at
@@ -75,37 +69,6 @@ def _relative_pose(R: np.ndarray, t: np.ndarray) -> Tensor:
     M = torch.eye(4, dtype=torch.float64)
     M[:3, :3], M[:3, 3] = torch.from_numpy(R), torch.from_numpy(t)
     return se3_from_matrix(M)
-
-
-def _to_tensor_image(image: np.ndarray) -> Tensor:
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255
-
-
-def thumbnail(image: Tensor) -> Tensor:
-    """Quarter-resolution grey [H/4, W/4] uint8 of a [3, H, W] float image in [0, 1]: what
-    the trajectory filler compares its pose candidates on."""
-    grey = (0.299 * image[0] + 0.587 * image[1] + 0.114 * image[2])[None, None]
-    return (F.avg_pool2d(grey, 4)[0, 0].clamp(0, 1) * 255 + 0.5).to(torch.uint8)
-
-
-def encode_frame(operator: UpdateOperator, masker: MotionMasker, image: Tensor,
-                 frame_index: int) -> dict[str, Tensor]:
-    """Per-frame features of both frontend parts, plus the frame's input index."""
-    feats = operator.encode(image)
-    feats.update(masker.encode(image))
-    feats["frame_index"] = torch.tensor(int(frame_index))
-    feats["thumb"] = thumbnail(image)
-    return feats
-
-
-def prior_disparity(depth: Tensor, h: int, w: int) -> Tensor:
-    """1/8-res disparity [h, w] from a working-res depth map (0 / non-finite = unknown):
-    the mean disparity of each 8x8 block's valid pixels, 0 where a block has none."""
-    d = torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth))
-    inv = torch.where(d > 0, 1.0 / d.clamp(min=1e-6), torch.zeros_like(d))
-    blocks_inv = inv[: h * 8, : w * 8].reshape(h, 8, w, 8)
-    cnt = (blocks_inv > 0).float().sum((1, 3))
-    return torch.where(cnt > 16, blocks_inv.sum((1, 3)) / cnt.clamp(min=1), torch.zeros(h, w))
 
 
 class Tracker:
@@ -206,7 +169,7 @@ class Tracker:
 
     # ------------------------------------------------------------------ keyframes
     def _add_keyframe(self, frame_index, timestamp, image):
-        img = _to_tensor_image(image)
+        img = image_tensor(image)
         prior = None
         if self.depth_prior is not None:
             depth = self.depth_prior.depth(frame_index, img)
@@ -279,7 +242,7 @@ class Tracker:
         self.counts["frontend_for_forward_motion"] = 1
         with self._timer("encode"):
             for k, image in enumerate(images):
-                feats = encode_frame(self.operator, self.masker, _to_tensor_image(image),
+                feats = encode_frame(self.operator, self.masker, image_tensor(image),
                                      self.store.frame_index[k])
                 for name, value in feats.items():
                     self.store.features[name][k] = value

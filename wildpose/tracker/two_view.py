@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..frontend.features import grey_u8
+
 __all__ = ["TwoViewConfig", "TwoView", "Keypoints", "CornerChain", "KeyframeLocator",
            "WarmupGeometry"]
 
@@ -127,7 +129,7 @@ class KeyframeLocator:
 
     def describe(self, image: np.ndarray) -> TwoView:
         """A working-resolution RGB uint8 frame [H, W, 3], ready to be either end."""
-        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        gray = grey_u8(image)
         c = cv2.goodFeaturesToTrack(gray, self.cfg.corners, self.cfg.corner_quality,
                                     self.cfg.min_distance)
         keypoints = None

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from ..ba import BAConfig, bundle_adjust
-from ..frontend.base import MotionMasker, UpdateOperator
+from ..contracts import MotionMasker, UpdateOperator
 from ..geometry.projective import projective_transform
 from ..tracker.edges import frame_distance
 from .clips import Clip
