@@ -8,13 +8,15 @@ runs with one checkout, then compare two such output trees file by file.
 The runs: the built-in example (wp-synth scene, then wp-depth with mesh and exports, as
 scripts/example.sh), wp-pose on a real video folder (first 60 frames) and wp-pose on two
 generated scenes. `compare` checks every trajectory (.tum), mask and depth file (png, npy, npz)
-and every other numeric text file to a float tolerance, and lists files present on one side only.
+and every other numeric text file to a float tolerance, the counts in each run.json exactly,
+and lists files present on one side only.
 Exit code 0 when all compared files agree, 1 otherwise.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -22,9 +24,9 @@ import time
 import zipfile
 from pathlib import Path
 
-REAL_VIDEO = Path("/work/shared/data/hololens-000")
+REAL_VIDEO = Path("/work/shared/data/hololens-000")  # default of --real-video
 
-# (name, [(module, args)]); "{out}" is replaced by the run's folder.
+# (name, [(module, args)]); "{out}" is replaced by the run's folder, "{real}" by --real-video.
 RUNS = [
     ("example", [
         ("wildpose.cli.synth", "--motion handheld --dynamic 3 --coverage 0.25 --frames 40 --seed 7 "
@@ -33,7 +35,7 @@ RUNS = [
                            "--mesh --export colmap,nerfstudio --overwrite"),
     ]),
     ("real60", [
-        ("wildpose.cli.pose", f"{REAL_VIDEO}/rgb --intrinsics {REAL_VIDEO}/K.txt --max-frames 60 "
+        ("wildpose.cli.pose", "{real}/rgb --intrinsics {real}/K.txt --max-frames 60 "
                               "--out {out}/result --overwrite"),
     ]),
     ("synth1", [
@@ -52,7 +54,7 @@ RUNS = [
 SKIP_SUFFIXES = {".mp4", ".json", ".log", ".ply", ".bin", ".db"}
 
 
-def produce(code: Path, out: Path, only: list[str] | None) -> int:
+def produce(code: Path, out: Path, only: list[str] | None, real: Path) -> int:
     env = dict(os.environ, PYTHONPATH=str(code.resolve()))
     for name, steps in RUNS:
         if only and name not in only:
@@ -60,7 +62,7 @@ def produce(code: Path, out: Path, only: list[str] | None) -> int:
         folder = out / name
         folder.mkdir(parents=True, exist_ok=True)
         for module, args in steps:
-            cmd = [sys.executable, "-m", module, *args.format(out=folder).split()]
+            cmd = [sys.executable, "-m", module, *args.format(out=folder, real=real).split()]
             t0 = time.perf_counter()
             r = subprocess.run(cmd, env=env, cwd=code, capture_output=True, text=True)
             print(f"{name}: {module} rc={r.returncode} {time.perf_counter() - t0:.1f}s", flush=True)
@@ -161,6 +163,14 @@ def compare(ref: Path, new: Path, atol: float) -> int:
             exact += 1
         else:
             print(f"close {rel}: max |a-b| = {worst:.3g}")
+    for rel in sorted(p.relative_to(ref) for p in ref.rglob("run.json")):
+        if not (new / rel).exists():
+            continue
+        ca = json.loads((ref / rel).read_text()).get("counts")
+        cb = json.loads((new / rel).read_text()).get("counts")
+        if ca != cb:
+            print(f"DIFF {rel}: counts {ca} vs {cb}")
+            bad += 1
     n = len(files_a & files_b)
     print(f"{n} files compared, {exact} bit-identical, {bad} differing or missing (atol {atol:g})")
     return 0 if bad == 0 else 1
@@ -173,13 +183,15 @@ def main() -> int:
     p.add_argument("--code", type=Path, required=True, help="checkout to run (becomes PYTHONPATH)")
     p.add_argument("--out", type=Path, required=True, help="folder for the outputs")
     p.add_argument("--only", nargs="+", choices=[n for n, _ in RUNS], help="run only these")
+    p.add_argument("--real-video", type=Path, default=REAL_VIDEO,
+                   help="folder with rgb/ and K.txt of a real video (default: %(default)s)")
     c = sub.add_parser("compare", help="compare two output trees")
     c.add_argument("ref", type=Path)
     c.add_argument("new", type=Path)
     c.add_argument("--atol", type=float, default=1e-6, help="largest accepted absolute difference")
     a = ap.parse_args()
     if a.cmd == "produce":
-        return produce(a.code, a.out, a.only)
+        return produce(a.code, a.out, a.only, a.real_video)
     return compare(a.ref, a.new, a.atol)
 
 

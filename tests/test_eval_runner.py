@@ -222,7 +222,7 @@ def test_depth_benchmark_runs_the_default_pipeline(tmp_path, capsys):
                                seed=1))
     write_scene(seq, tmp_path / "bonn" / "rgbd_bonn_balloon", video=False)
     fast = tmp_path / "fast.yaml"
-    fast.write_text("pose: {tracker: {warmup: 4}}\n"
+    fast.write_text("pose: {tracker: {warmup: {keyframes: 4}}}\n"
                     "depth: {cvd: {stage1_iters: 10, stage2_iters: 5}, mesh: false, "
                     "preview: false, exports: []}\n")
     args = ["depth", "--dataset", "bonn", "--root", str(tmp_path / "bonn"), "--stride", "2",

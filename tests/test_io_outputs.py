@@ -225,11 +225,12 @@ def test_configs_from_mappings_nest_and_name_unknown_keys():
     from wildpose.io.config import config_from_mapping
     from wildpose.pipeline import PoseConfig
 
-    cfg = config_from_mapping(PoseConfig, {"tracker": {"final_iters": [3, 4], "two_view": {
-        "min_inliers": 50}, "frontend_ba": {"iterations": 2}}, "dis": {"preset": "fast"}})
-    assert cfg.tracker.final_iters == (3, 4) and cfg.tracker.two_view.min_inliers == 50
-    assert cfg.tracker.frontend_ba.iterations == 2 and cfg.dis.preset == "fast"
-    assert cfg.tracker.window == PoseConfig().tracker.window  # the rest keeps its defaults
+    cfg = config_from_mapping(PoseConfig, {"tracker": {"backend": {"final_iters": [3, 4]}, "two_view": {
+        "min_inliers": 50}, "window": {"ba": {"iterations": 2}}}, "dis": {"preset": "fast"}})
+    assert cfg.tracker.backend.final_iters == (3, 4) and cfg.tracker.two_view.min_inliers == 50
+    assert cfg.tracker.window.ba.iterations == 2 and cfg.dis.preset == "fast"
+    assert cfg.tracker.window.size == PoseConfig().tracker.window.size  # the rest keeps its defaults
+    assert cfg.tracker.loop == PoseConfig().tracker.loop
     assert config_from_mapping(PoseConfig, {"tracker": {"two_view": None}}).tracker.two_view is None
     assert config_from_mapping(PoseConfig, cfg) is cfg
     with pytest.raises(InputError, match=r"config\.tracker: unknown setting\(s\) windw"):

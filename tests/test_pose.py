@@ -138,9 +138,9 @@ def test_an_explicit_backend_damping_holds_whatever_the_motion():
 
     ap = argparse.ArgumentParser()
     add_input_arguments(ap)
-    assert pose_config(ap.parse_args(["v.mp4"])).tracker.forward_damping_scale == 0.1
+    assert pose_config(ap.parse_args(["v.mp4"])).tracker.forward.damping_scale == 0.1
     cfg = pose_config(ap.parse_args(["v.mp4", "--backend-damping", "0.5"]))
-    assert cfg.tracker.backend_ba.damping_scale == 0.5 and cfg.tracker.forward_damping_scale is None
+    assert cfg.tracker.backend.ba.damping_scale == 0.5 and cfg.tracker.forward.damping_scale is None
 
 
 def test_flow_resolutions_keep_the_forward_backward_scale_in_working_pixels():
@@ -163,8 +163,8 @@ def test_flow_resolutions_keep_the_forward_backward_scale_in_working_pixels():
 
 
 @pytest.mark.parametrize("flag,field", [
-    ("--frontend-thresh", lambda cfg: cfg.tracker.frontend_thresh),
-    ("--backend-damping", lambda cfg: cfg.tracker.backend_ba.damping_scale),
+    ("--frontend-thresh", lambda cfg: cfg.tracker.window.edge_thresh),
+    ("--backend-damping", lambda cfg: cfg.tracker.backend.ba.damping_scale),
 ])
 def test_tracker_options_reach_the_tracker(tmp_path, capsys, flag, field):
     import argparse

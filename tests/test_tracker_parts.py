@@ -269,11 +269,11 @@ def test_removed_keyframes_leave_nothing_in_the_edge_cache():
     with torch.no_grad():
         for k, rgb in enumerate(seq.rgb):
             tracker.track(k, float(k), pre(rgb))
-    assert tracker.counts["keyframes_removed"] > 0
+    assert tracker.stats.keyframes_removed > 0
     keyframes = set(tracker.store.frame_index)
-    cached = {f for pair in tracker.pair_state for f in pair}
+    cached = {f for pair in tracker.factors.pair_state for f in pair}
     assert cached <= keyframes, f"cache holds removed keyframes {sorted(cached - keyframes)}"
-    for op, mk in tracker.pair_state.values():
+    for op, mk in tracker.factors.pair_state.values():
         for t in (*op.values(), *mk.values()):
             assert t.untyped_storage().nbytes() == t.numel() * t.element_size()
 
@@ -305,8 +305,8 @@ def test_warmup_ends_where_a_fast_turn_leaves_its_corners(shared_data):
     errors = {}
     for min_tracks in (60, 0):
         cfg = PoseConfig()
-        cfg.tracker.warmup_min_tracks = min_tracks
-        cfg.tracker.loop_closure = False
+        cfg.tracker.warmup.min_tracks = min_tracks
+        cfg.tracker.loop.enabled = False
         res, _ = estimate_poses(open_source(str(root / "rgb"), start=180, end=225), calib, cfg,
                                 progress=False)
         errors[min_tracks] = ate(res.c2w, gt).rmse
@@ -357,7 +357,7 @@ def test_warmup_places_the_keyframes_past_its_geometry_by_corners(shared_data):
     root = shared_data / "hololens-000"
     gt = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)[45:75]
     cfg = PoseConfig()
-    cfg.tracker.loop_closure = False
+    cfg.tracker.loop.enabled = False
     res, _ = estimate_poses(open_source(str(root / "rgb"), start=45, end=75),
                             parse_intrinsics(file=str(root / "K.txt")), cfg, progress=False)
     assert res.counts["warmup_from_corners"] == 3

@@ -46,19 +46,19 @@ def test_a_camera_turning_in_place_or_barely_moving_has_no_direction():
 
 def test_the_global_bas_of_a_forward_camera_use_less_damping():
     from wildpose.frontend.classical import DISFlowOperator, ResidualMotionMasker
-    from wildpose.tracker.config import TrackerConfig
+    from wildpose.tracker.config import ForwardConfig, TrackerConfig
     from wildpose.tracker.tracker import Tracker
 
     K = (100.0, 100.0, 64.0, 48.0)
     for direction, scale, forward_bas in (((0, 0, 1), 0.1, 1), ((1, 0, 0.2), 1.0, 0)):
         tracker = Tracker(K, (96, 128), DISFlowOperator(), ResidualMotionMasker())
         tracker.store.poses = path(direction).float()
-        assert tracker._backend_ba().damping_scale == pytest.approx(scale)
-        assert tracker.counts.get("global_ba_forward", 0) == forward_bas
+        assert tracker.backend.ba_config().damping_scale == pytest.approx(scale)
+        assert (tracker.stats.global_ba_forward or 0) == forward_bas
     off = Tracker(K, (96, 128), DISFlowOperator(), ResidualMotionMasker(),
-                  config=TrackerConfig(forward_damping_scale=None))
+                  config=TrackerConfig(forward=ForwardConfig(damping_scale=None)))
     off.store.poses = path((0, 0, 1)).float()
-    assert off._backend_ba().damping_scale == 1.0 and "global_ba_forward" not in off.counts
+    assert off.backend.ba_config().damping_scale == 1.0 and off.stats.global_ba_forward is None
 
 
 def test_kitti_is_tracked_as_forward_motion(shared_data):
@@ -104,7 +104,7 @@ def test_kitti_switched_at_the_warmup_is_the_full_resolution_run(shared_data):
 def test_warmup_keyframes_moving_forward_switch_the_flow_to_full_resolution():
     from wildpose.frontend.classical import DISConfig, DISFlowOperator, ResidualMotionMasker, _gray
     from wildpose.frontend.features import encode_frame, image_tensor
-    from wildpose.tracker.config import TrackerConfig
+    from wildpose.tracker.config import ForwardConfig, TrackerConfig
     from wildpose.tracker.tracker import Tracker
 
     K = (100.0, 100.0, 64.0, 48.0)
@@ -117,15 +117,15 @@ def test_warmup_keyframes_moving_forward_switch_the_flow_to_full_resolution():
             feats = encode_frame(tracker.operator, tracker.masker, image_tensor(image), k)
             tracker.store.append(k, k / 30, feats)
         tracker.store.poses = path(direction, n=8).float()
-        tracker._warmup_images = list(images)
+        tracker.warmup.images = list(images)
         if placed_by_corners:
-            tracker.counts["warmup_from_corners"] = 8
-        tracker._choose_frontend_settings()
-        assert tracker._warmup_images == []  # nothing kept past the warm-up
+            tracker.stats.warmup_from_corners = 8
+        tracker.warmup.choose_frontend_settings()
+        assert tracker.warmup.images == []  # nothing kept past the warm-up
         return tracker
 
     car = warmed_up((0, 0, 1))
-    assert car.counts["frontend_for_forward_motion"] == 1
+    assert car.stats.frontend_for_forward_motion == 1
     assert (car.operator.cfg.downsample, car.operator.cfg.fb_sigma, car.operator._pool) == (1, 2.0, 8)
     # Every warm-up keyframe is encoded again, as a full-resolution run would have encoded it.
     for k, image in enumerate(images):
@@ -137,12 +137,12 @@ def test_warmup_keyframes_moving_forward_switch_the_flow_to_full_resolution():
     ten_degrees = (np.sin(np.radians(10)), 0, np.cos(np.radians(10)))
     for tracker in (warmed_up((1, 0, 0.2)), warmed_up(ten_degrees),
                     warmed_up((0, 0, 1), placed_by_corners=False),  # poses from no geometry
-                    warmed_up((0, 0, 1), config=TrackerConfig(forward_frontend_max_angle=None)),
+                    warmed_up((0, 0, 1), config=TrackerConfig(forward=ForwardConfig(frontend_max_angle=None))),
                     warmed_up((0, 0, 1), dis=DISConfig(forward_downsample=None))):
-        assert "frontend_for_forward_motion" not in tracker.counts
+        assert tracker.stats.frontend_for_forward_motion is None
         assert tracker.operator.cfg.downsample == 2
         assert tracker.store.features["gray"][0].shape == (48, 64)
-    assert warmed_up(ten_degrees)._backend_ba().damping_scale == pytest.approx(0.1)
+    assert warmed_up(ten_degrees).backend.ba_config().damping_scale == pytest.approx(0.1)
 
 
 def test_bad_flow_resolutions_are_refused():

@@ -91,12 +91,12 @@ def pose_config(args) -> PoseConfig:
     cfg = PoseConfig(frontend=args.frontend, weights=args.weights, backbone=args.backbone,
                      device=args.device, threads=args.threads or None)
     cfg.tracker.use_masks = not args.no_masks
-    cfg.tracker.loop_closure = not args.no_loop_closure
+    cfg.tracker.loop.enabled = not args.no_loop_closure
     if args.frontend_thresh is not None:
-        cfg.tracker.frontend_thresh = args.frontend_thresh
+        cfg.tracker.window.edge_thresh = args.frontend_thresh
     if args.backend_damping is not None:
-        cfg.tracker.backend_ba.damping_scale = args.backend_damping
-        cfg.tracker.forward_damping_scale = None  # the user's factor, whatever the motion
+        cfg.tracker.backend.ba.damping_scale = args.backend_damping
+        cfg.tracker.forward.damping_scale = None  # the user's factor, whatever the motion
     cfg.dis.match_exposure = args.match_exposure
     if args.flow_resolution == "full":
         cfg.dis = cfg.dis.at_downsample(1)

@@ -13,18 +13,21 @@ observed flow lands, give its static probability.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..ba import bundle_adjust
+from ..ba import BAConfig, bundle_adjust
+from ..contracts import MotionMasker, UpdateOperator
 from ..frontend.features import encode_frame, image_tensor
 from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul, se3_to_matrix
 from ..geometry.projective import pixel_grid, projective_transform
 from ..io.diskmaps import DiskMaps
-
-BATCH = 32
+from .config import FillerConfig
+from .keyframes import KeyframeStore
 
 
 def interpolate_pose(p0: Tensor, p1: Tensor, alpha: Tensor) -> Tensor:
@@ -48,11 +51,12 @@ def splat_dynamic(masks: Tensor, targets: Tensor, h: int, w: int, frame: Tensor,
     return 1 - dyn[:, 0]
 
 
-def photometric_error(thumb_i: Tensor, thumb_j: Tensor, coords: Tensor, valid: Tensor) -> Tensor:
+def photometric_error(thumb_i: Tensor, thumb_j: Tensor, coords: Tensor, valid: Tensor,
+                      min_overlap: float = 0.1) -> Tensor:
     """Median absolute grey difference [E] between the 1/8-res cells of frame i and where
     they land in frame j (``coords`` [E, h, w, 2] in 1/8-res pixels, ``valid`` [E, h, w]),
-    on quarter-resolution grey thumbnails [E, h4, w4] uint8; inf where under a tenth of
-    the cells land inside frame j."""
+    on quarter-resolution grey thumbnails [E, h4, w4] uint8; inf where under ``min_overlap``
+    of the cells land inside frame j."""
     gi, gj = thumb_i.float()[:, None] / 255, thumb_j.float()[:, None] / 255
     h4, w4 = gi.shape[-2:]
     h, w = coords.shape[1:3]
@@ -68,41 +72,54 @@ def photometric_error(thumb_i: Tensor, thumb_j: Tensor, coords: Tensor, valid: T
     diff = (at(gi, grid) - at(gj, coords)).abs()
     diff = torch.where(inside, diff, torch.full_like(diff, float("nan"))).flatten(1)
     err = torch.nanmedian(diff, dim=1).values
-    enough = inside.flatten(1).float().mean(1) >= 0.1
+    enough = inside.flatten(1).float().mean(1) >= min_overlap
     return torch.where(enough & torch.isfinite(err), err, torch.full_like(err, float("inf")))
 
 
 def keeps_refinement(err_interpolated: Tensor, err_refined: Tensor, frame: Tensor, n: int) -> Tensor:
     """[n] bool: frame f keeps its refined pose when none of its edges (``frame`` [E] in
     0..n-1) has a larger photometric error [E] at the refined pose than at the
-    interpolated one.
-
-    Measured on KITTI (51 frames, 14 keyframes): refining every frame gave 0.73 m ATE,
-    interpolation alone 0.58 m, the mean error over a frame's edges as the test 0.55 m,
-    this test 0.35 m. The mean let frame 47 keep a pose 2.85 m off that fitted keyframe 48
-    (itself about 0.9 m off) better and keyframe 40 worse."""
+    interpolated one: a pose that fits one keyframe better at another's expense is not kept."""
     worse = (err_refined > err_interpolated).to(torch.float32)
     return torch.zeros(n).index_add_(0, frame, worse) == 0
 
 
-def fill_trajectory(tracker, frames_again, static: bool):
-    """Returns (c2w [N, 4, 4], static_prob [N, h, w]) in the order of ``tracker.frames``;
-    static_prob is a :class:`DiskMaps`, so that memory does not grow with N."""
-    store, h, w = tracker.store, tracker.h, tracker.w
-    n_all = len(tracker.frames)
-    order = {f: k for k, (f, _) in enumerate(tracker.frames)}
+@dataclass
+class Filled:
+    """The filler's output, in the order of the tracked frames."""
+
+    c2w: np.ndarray  # [N, 4, 4]
+    static_prob: DiskMaps  # [N, h, w], on disk so that memory does not grow with N
+    refined: int | None = None  # frames that kept the refined pose (None: no refinement ran)
+    interpolated: int | None = None  # frames that kept the interpolated one
+
+
+def fill_trajectory(store: KeyframeStore, operator: UpdateOperator, masker: MotionMasker,
+                    edges, frames: list[tuple[int, float]], frames_again, static: bool,
+                    config: FillerConfig, ba: BAConfig, use_masks: bool) -> Filled:
+    """Poses and static probabilities of every tracked frame (``frames``: (input index,
+    timestamp) in tracking order). ``edges`` is the final graph (ii, jj, masks) or None;
+    ``frames_again`` iterates over the same frames once more as (frame_index, timestamp,
+    working image); ``static``: the camera never moved (every pose is the identity)."""
+    h, w = store.h, store.w
+    n_all = len(frames)
+    order = {f: k for k, (f, _) in enumerate(frames)}
     c2w = np.tile(np.eye(4), (n_all, 1, 1))
     static_prob = DiskMaps(n_all, h, w, fill=1.0)
+    out = Filled(c2w, static_prob)
     if static or len(store) == 0:
-        return c2w, static_prob
+        return out
 
     kf_frames = np.array(store.frame_index)
     kf_ts = np.array(store.timestamp)
     kf_c2w = se3_to_matrix(se3_inv(store.poses)).double().numpy()
-    kf_static = _keyframe_static(tracker)
+    kf_static = _keyframe_static(store, edges)
     for k, f in enumerate(kf_frames):
         c2w[order[f]] = kf_c2w[k]
         static_prob[order[f]] = kf_static[k]
+
+    def fill(batch):
+        _fill_batch(store, operator, masker, batch, kf_frames, kf_ts, order, out, config, ba, use_masks)
 
     kf_set = set(kf_frames.tolist())
     batch = []
@@ -110,33 +127,34 @@ def fill_trajectory(tracker, frames_again, static: bool):
         if frame_index in kf_set or frame_index not in order:
             continue
         batch.append((frame_index, timestamp, image))
-        if len(batch) == BATCH:
-            _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob)
+        if len(batch) == config.batch:
+            fill(batch)
             batch = []
     if batch:
-        _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob)
-    return c2w, static_prob
+        fill(batch)
+    return out
 
 
-def _keyframe_static(tracker) -> np.ndarray:
+def _keyframe_static(store: KeyframeStore, edges) -> np.ndarray:
     """Per keyframe, the most static of its out-edges' final motion masks (1 where it has none)."""
-    n = len(tracker.store)
-    out = np.ones((n, tracker.h, tracker.w), dtype=np.float32)
-    if tracker.global_edges is None or tracker.global_edges[2] is None:
+    n = len(store)
+    out = np.ones((n, store.h, store.w), dtype=np.float32)
+    if edges is None or edges[2] is None:
         return out
-    ii, _, masks = tracker.global_edges
+    ii, _, masks = edges
     # A keyframe pixel is static if one of its edges explains it rigidly: the others may
     # see it occluded or leaving the view, where the flow has nothing to match.
-    best = torch.full((n, tracker.h, tracker.w), -1.0).scatter_reduce(
+    best = torch.full((n, store.h, store.w), -1.0).scatter_reduce(
         0, ii[:, None, None].expand_as(masks), masks.float(), "amax")
     has = torch.zeros(n, dtype=torch.bool).index_fill(0, ii, True)
     out[has.numpy()] = best[has].numpy()
     return out
 
 
-def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
-    store, cfg = tracker.store, tracker.cfg
+def _fill_batch(store, operator, masker, batch, kf_frames, kf_ts, order, out: Filled,
+                cfg: FillerConfig, ba: BAConfig, use_masks: bool):
     nk = len(store)
+    h, w = store.h, store.w
     # Neighbouring keyframes of each frame (by input index).
     nb = []
     for f, t, _ in batch:
@@ -157,49 +175,47 @@ def _fill_batch(tracker, batch, kf_frames, kf_ts, order, c2w, static_prob):
         alpha.append(0.0 if t1 == t0 else float(max((t - t0) / (t1 - t0), 0)))
     init = interpolate_pose(p0, p1, torch.tensor(alpha, dtype=p0.dtype))
     poses = torch.cat([store.poses[used], init])
-    disps = torch.cat([store.disps[used], torch.ones(nbatch, tracker.h, tracker.w)])
+    disps = torch.cat([store.disps[used], torch.ones(nbatch, h, w)])
 
-    feats = [encode_frame(tracker.operator, tracker.masker, image_tensor(img), f)
-             for f, _, img in batch]
+    feats = [encode_frame(operator, masker, image_tensor(img), f) for f, _, img in batch]
     src = [k for ks in nb for k in ks]
     dst = [b for b, ks in enumerate(nb) for _ in ks]
     fi = {name: torch.stack([store.features[name][k] for k in src]) for name in store.features}
     fj = {name: torch.stack([feats[b][name] for b in dst]) for name in feats[0]}
     ii = torch.tensor([loc[k] for k in src])
     jj = torch.tensor(dst) + nu
-    op = tracker.operator.init_edges(fi, fj)
-    mk = tracker.masker.init_edges(fi, fj)
+    op = operator.init_edges(fi, fj)
+    mk = masker.init_edges(fi, fj)
 
     def error():  # per edge, of the current poses
         proj = projective_transform(poses, disps, store.intrinsics, ii, jj)
-        return photometric_error(fi["thumb"], fj["thumb"], proj.coords, proj.valid)
+        return photometric_error(fi["thumb"], fj["thumb"], proj.coords, proj.valid, cfg.min_overlap)
 
     def update():
         proj = projective_transform(poses, disps, store.intrinsics, ii, jj)
-        upd, state = tracker.operator.update(fi, fj, op, proj.coords, proj.valid)
-        masks = (tracker.masker.mask(fi, fj, mk, upd, proj.coords, proj.valid) if cfg.use_masks
+        upd, state = operator.update(fi, fj, op, proj.coords, proj.valid)
+        masks = (masker.mask(fi, fj, mk, upd, proj.coords, proj.valid) if use_masks
                  else torch.ones_like(upd.weight[..., 0]))
         return upd, state, masks
 
-    err_interpolated = error() if cfg.filler_iters else None
-    for _ in range(cfg.filler_iters):
+    err_interpolated = error() if cfg.iters else None
+    for _ in range(cfg.iters):
         upd, op, masks = update()
         poses, _ = bundle_adjust(poses, disps, store.intrinsics, upd.target,
-                                 upd.weight * tracker.masker.ba_weight(masks)[..., None],
+                                 upd.weight * masker.ba_weight(masks)[..., None],
                                  torch.ones_like(disps), ii, jj, t0=nu, motion_only=True,
-                                 config=cfg.backend_ba)
-    if cfg.filler_iters:
+                                 config=ba)
+    if cfg.iters:
         # The refinement stays only where it brought no keyframe's pixels further from
         # what the frame shows (see keeps_refinement).
         refined = keeps_refinement(err_interpolated, error(), jj - nu, nbatch)
         poses = torch.cat([poses[:nu], torch.where(refined[:, None], poses[nu:], init)])
-        tracker.counts["filler_refined"] = tracker.counts.get("filler_refined", 0) + int(refined.sum())
-        tracker.counts["filler_interpolated"] = (tracker.counts.get("filler_interpolated", 0)
-                                                 + int((~refined).sum()))
+        out.refined = (out.refined or 0) + int(refined.sum())
+        out.interpolated = (out.interpolated or 0) + int((~refined).sum())
     # The masks of the poses kept.
     upd, op, masks = update()
-    probs = splat_dynamic(masks, upd.target, tracker.h, tracker.w, jj - nu, nbatch)
+    probs = splat_dynamic(masks, upd.target, h, w, jj - nu, nbatch)
     mats = se3_to_matrix(se3_inv(poses[nu:])).double().numpy()
     for b, (f, _, _) in enumerate(batch):
-        c2w[order[f]] = mats[b]
-        static_prob[order[f]] = probs[b].numpy()
+        out.c2w[order[f]] = mats[b]
+        out.static_prob[order[f]] = probs[b].numpy()

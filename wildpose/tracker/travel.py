@@ -3,7 +3,7 @@
 Under forward motion the points near the direction of travel see little parallax, so their
 disparities are weakly observed, and the global BAs' disparity damping holds them, and the
 map's scale with them, near where they started. The tracker lowers that damping for such a
-camera (``TrackerConfig.forward_damping_scale``).
+camera (``TrackerConfig.forward.damping_scale``).
 """
 
 from __future__ import annotations
