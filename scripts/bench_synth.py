@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from wildpose.synth import SceneConfig, generate
-from wildpose.synth.scene import build_scene
+from wildpose.synth.build import build_scene
 from wildpose.synth.sequence import render_frames
 
 

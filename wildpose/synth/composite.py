@@ -18,10 +18,11 @@ import torch
 from scipy.spatial.transform import Rotation, Slerp
 
 from wildpose.errors import InputError, MissingInputError
+from wildpose.synth.build import Placement, calibrate_coverage, draw_objects
 from wildpose.synth.config import SceneConfig
 from wildpose.synth.motion import CameraPath, make_pose
 from wildpose.synth.raycast import Rays
-from wildpose.synth.scene import Placement, Scene, calibrate_coverage, draw_objects
+from wildpose.synth.scene import Scene
 from wildpose.synth.sequence import SynthSequence, fill_depth, render_frames, summarize
 from wildpose.synth.texture import TextureBank
 

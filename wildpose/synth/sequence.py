@@ -10,10 +10,11 @@ import numpy as np
 import torch
 
 from wildpose.errors import InputError
+from wildpose.synth.build import build_scene
 from wildpose.synth.config import PhotometricConfig, SceneConfig
 from wildpose.synth.motion import RandomProcess, smoothstep
 from wildpose.synth.raycast import Rays
-from wildpose.synth.scene import Scene, build_scene, pair_flow
+from wildpose.synth.scene import Scene, pair_flow
 
 
 @dataclass
