@@ -61,32 +61,55 @@ def test_argument_types_refuse_non_positive_numbers():
             positive_int(bad)
 
 
-def test_ctrl_c_while_a_command_starts_is_one_line(monkeypatch, capsys):
-    import importlib
+def test_ctrl_c_while_a_command_starts_is_one_line(monkeypatch, capsys, tmp_path):
+    import builtins
 
-    from wildpose.cli import launch
+    from wildpose.cli import pose
 
-    def interrupted(name):
-        raise KeyboardInterrupt
+    real_import = builtins.__import__
 
-    monkeypatch.setattr(importlib, "import_module", interrupted)
-    assert launch.wp_pose() == 130
-    assert capsys.readouterr().err == "\nwp-pose: interrupted while starting\n"
+    def interrupted(name, *args, **kwargs):  # Ctrl-C while the pipeline's modules load
+        if name == "wildpose.pipeline":
+            raise KeyboardInterrupt
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", interrupted)
+    assert pose.main(["v.mp4", "--intrinsics", "1", "1", "1", "1", "--out", str(tmp_path / "o")]) == 130
+    assert capsys.readouterr().err == "\nwp-pose: interrupted; the output folder was left as it was\n"
 
 
 def test_every_console_script_reaches_its_command(monkeypatch, capsys):
+    import importlib
     import sys
     from pathlib import Path
 
     import tomllib
 
-    from wildpose.cli import launch
-
     scripts = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
-    assert scripts and all(v.startswith("wildpose.cli.launch:") for v in scripts.values())
+    assert scripts
     for prog, target in scripts.items():
+        module, function = target.split(":")
         monkeypatch.setattr(sys, "argv", [prog, "--version"])
         with pytest.raises(SystemExit) as done:
-            getattr(launch, target.split(":")[1])()
+            getattr(importlib.import_module(module), function)()
         assert done.value.code == 0
         assert capsys.readouterr().out.startswith(prog)
+
+
+@pytest.mark.parametrize("module", ["wildpose.cli.pose", "videodepth.cli", "wildpose.cli.synth", "eval.cli"])
+def test_help_loads_no_heavy_module(module):
+    """--help and argument errors come before torch, OpenCV, SciPy, Matplotlib or Open3D load."""
+    import subprocess
+    import sys
+
+    code = ("import runpy, sys\n"
+            f"sys.argv = ['prog', '--help']\n"
+            "try:\n"
+            f"    runpy.run_module({module!r}, run_name='__main__')\n"
+            "except SystemExit:\n"
+            "    pass\n"
+            "heavy = ('torch', 'cv2', 'scipy', 'matplotlib', 'open3d')\n"
+            "print(sorted(m for m in heavy if m in sys.modules), file=sys.stderr)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.strip().splitlines()[-1] == "[]"

@@ -13,13 +13,19 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from wildpose.cli.common import HelpFormatter, positive_int, run_command
 from wildpose.errors import WildPoseError
 from wildpose.runtime import tune_allocator
 
-from .cvd import CVDConfig
-from .pipeline import DepthStageConfig, VideoDepthConfig, run_depth, run_video_depth
+from .cvd_config import CVDConfig
+
+if TYPE_CHECKING:
+    from .pipeline import DepthStageConfig
+
+# The pipeline (torch, OpenCV, Open3D) is imported after the arguments are parsed, inside
+# the command's interruption handling, so that --help and argument errors are immediate.
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -56,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def depth_config(args) -> DepthStageConfig:
     """The depth stage's settings from wp-depth's arguments."""
+    from .pipeline import DepthStageConfig
+
     if args.window <= CVDConfig.overlap:
         raise WildPoseError(f"--window must be more than the {CVDConfig.overlap} frames that "
                             f"consecutive windows share, got {args.window}")
@@ -84,6 +92,8 @@ def main(argv=None) -> int:
 
 
 def _run(args, command: list[str]) -> int:
+    from .pipeline import VideoDepthConfig, run_depth, run_video_depth
+
     progress = not args.quiet
     cfg = depth_config(args)
     t = time.perf_counter()

@@ -20,6 +20,8 @@ from wildpose.frontend.dis import create_dis, dis_flow
 from wildpose.frontend.features import grey_u8
 from wildpose.geometry.projective import pixel_grid
 
+from .cvd_config import FlowConfig
+
 __all__ = ["FlowProvider", "DISFlow", "FlowConfig", "StepFlows", "fb_valid", "patch_zncc",
            "geometric_flow", "compute_step_flows"]
 
@@ -62,42 +64,6 @@ class DISFlow:
         grid = pixel_grid(*gi.shape).numpy()
         res = dis_flow(self._dis, gi, _sample_bilinear(gj, grid + init), None)
         return (res + _sample_bilinear(init, grid + res)).astype(np.float32, copy=False)
-
-
-@dataclass
-class FlowConfig:
-    """Which pairs get a flow, and when a flow vector is trusted.
-
-    Attributes:
-        steps: frame offsets s of the pairs (i, i + s); MegaSaM uses (1, 2, 4, 8, 15).
-        fb_thresh: a forward vector is valid where ``|f(p) + b(p + f(p))| <`` this (pixels of
-            the flow's resolution; 1.0 as in MegaSaM).
-        min_zncc: a vector is valid only where the zero-normalised cross-correlation of the
-            ``zncc_patch`` x ``zncc_patch`` grey patches around p in frame i and around
-            ``p + f(p)`` in frame j (:func:`patch_zncc`) is at least this; -1 disables it.
-            The forward-backward check alone is circular for guided flows: where DIS finds
-            no residual, both directions return the guide, and a guide from a wrong geometry
-            passes it (hololens with wp-pose's poses: 98-100 % of the step >= 4 vectors that
-            passed were more than 10 px off, BENCHMARKS.md); the patch correlation looks at
-            the images only. At 0.6, 80 % of hololens' step >= 4 vectors with the true
-            poses' guide that pass both checks are within 3 px.
-        zncc_patch: odd patch size in pixels.
-    """
-
-    steps: tuple[int, ...] = (1, 2, 4, 8, 15)
-    fb_thresh: float = 1.0
-    min_zncc: float = 0.6
-    zncc_patch: int = 7
-
-    def __post_init__(self) -> None:
-        self.steps = tuple(int(s) for s in self.steps)
-        if not self.steps or min(self.steps) < 1 or len(set(self.steps)) != len(self.steps):
-            raise InputError(f"flow steps must be distinct positive integers, got {self.steps}")
-        if self.fb_thresh <= 0:
-            raise InputError(f"fb_thresh must be > 0, got {self.fb_thresh}")
-        if not -1 <= self.min_zncc <= 1 or self.zncc_patch < 3 or self.zncc_patch % 2 == 0:
-            raise InputError(f"need -1 <= min_zncc <= 1 and an odd zncc_patch >= 3, got "
-                             f"{self.min_zncc}, {self.zncc_patch}")
 
 
 @dataclass

@@ -408,6 +408,10 @@ def run_video_depth(frames, intrinsics, out_dir: str | Path, *, timestamps=None,
     temporary folder that replaces ``out_dir`` only when both are done, so a failure in the
     depth stage loses no earlier result.
 
+    A path or frame source is decoded once per stage, and once more by the pose stage's
+    filler, which streams the frames a second time so that the pose stage's memory does not
+    grow with the video; images given as arrays are never decoded.
+
     Args:
         frames: a video / image-folder / TUM-folder path, a frame source, or RGB uint8 images
             ``[H, W, 3]`` (an array, a list or any iterable; read into memory, since the

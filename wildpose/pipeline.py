@@ -106,17 +106,21 @@ def _as_source(frames, timestamps) -> FrameSource:
 
 def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig | None = None,
                    depth_prior: str | Path | DepthPrior | None = None, depth_scale: float | None = None,
-                   progress: bool = True, operator: UpdateOperator | None = None
-                   ) -> tuple[TrackResult, Preprocessor]:
-    """Run the tracker over ``source`` (two passes: tracking, then the filler).
+                   progress: bool = True, operator: UpdateOperator | None = None,
+                   preprocessor: Preprocessor | None = None) -> tuple[TrackResult, Preprocessor]:
+    """Run the tracker over ``source``. It reads the frames twice: tracking, then the
+    filler's pass, which streams them again so that memory does not grow with the video.
 
     ``operator`` replaces the configured frontend's update operator (its masker stays),
-    e.g. :class:`~wildpose.frontend.oracle.GroundTruthFlowOperator` for a diagnostic."""
+    e.g. :class:`~wildpose.frontend.oracle.GroundTruthFlowOperator` for a diagnostic.
+    ``preprocessor``: the working-resolution preprocessor when the caller already built it
+    (with a ``depth_prior`` built on it); None builds it and checks the source first."""
     cfg = config or PoseConfig()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    source.check_min_frames(2)
-    pre = working_preprocessor(cfg, calib, source)
+    if preprocessor is None:
+        source.check_min_frames(2)
+    pre = preprocessor or working_preprocessor(cfg, calib, source)
     depth_prior = _as_depth_prior(depth_prior, depth_scale, pre, source)
     configured, masker = _frontend(cfg)
     operator = operator or configured
@@ -179,8 +183,9 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
         None if distortion is None else np.asarray(distortion, dtype=np.float64))
     t = time.perf_counter()
     source.check_min_frames(2)
-    prior = _as_depth_prior(depth_prior, depth_scale, working_preprocessor(cfg, calib, source), source)
-    result, pre = estimate_poses(source, calib, cfg, prior, progress=progress)
+    pre = working_preprocessor(cfg, calib, source)
+    prior = _as_depth_prior(depth_prior, depth_scale, pre, source)  # files checked before tracking
+    result, _ = estimate_poses(source, calib, cfg, prior, progress=progress, preprocessor=pre)
     elapsed = time.perf_counter() - t
 
     def dynamic_masks():

@@ -11,13 +11,18 @@ import re
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .. import __version__
 from ..errors import WildPoseError
-from ..io import open_source, parse_intrinsics
-from ..pipeline import PoseConfig, run_pose
 from ..runtime import tune_allocator
 from .common import HelpFormatter, non_negative_int, positive_float, positive_int, run_command
+
+if TYPE_CHECKING:
+    from ..pipeline import PoseConfig
+
+# torch, OpenCV and the pipeline are imported after the arguments are parsed (inside the
+# command's interruption handling), so that --help and argument errors are immediate.
 
 
 def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True) -> None:
@@ -88,6 +93,8 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
 
 
 def pose_config(args) -> PoseConfig:
+    from wildpose.pipeline import PoseConfig
+
     cfg = PoseConfig(frontend=args.frontend, weights=args.weights, backbone=args.backbone,
                      device=args.device, threads=args.threads or None)
     cfg.tracker.use_masks = not args.no_masks
@@ -106,6 +113,8 @@ def pose_config(args) -> PoseConfig:
 
 
 def calibration(args):
+    from wildpose.io.intrinsics import parse_intrinsics
+
     vals = args.intrinsics
     if not vals:
         raise WildPoseError("--intrinsics is required: fx fy cx cy, or a calibration file")
@@ -124,6 +133,8 @@ def _is_number(s: str) -> bool:
 
 
 def open_input(args):
+    from wildpose.io.frames import open_source
+
     return open_source(args.input, stride=args.stride, start=args.start, end=args.end,
                        max_frames=args.max_frames, fps=args.fps)
 
@@ -136,6 +147,8 @@ def main(argv=None) -> int:
     tune_allocator()
 
     def body() -> int:
+        from wildpose.pipeline import run_pose
+
         t = time.perf_counter()
         out = run_pose(open_input(args), calibration(args), args.out, config=pose_config(args),
                        overwrite=args.overwrite, depth_prior=args.depth_prior,

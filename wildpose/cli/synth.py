@@ -13,16 +13,13 @@ import json
 import logging
 import sys
 
-import torch
-
 from wildpose import __version__
 from wildpose.cli.common import HelpFormatter, at_least_two, non_negative_int, positive_float, positive_int, run_command
-from wildpose.io.folders import OutputFolder
-from wildpose.synth.composite import composite, load_posed_rgbd
 from wildpose.synth.config import LAYOUTS, PhotometricConfig, SceneConfig
 from wildpose.synth.motion import CAMERA_MOTIONS
-from wildpose.synth.sequence import generate
-from wildpose.synth.writer import write_tum
+
+# The generator (torch, OpenCV) is imported after the arguments are parsed, so that --help
+# and argument errors are immediate.
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,10 +62,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
 
     def body() -> int:
+        import torch
+
+        from wildpose.io.folders import OutputFolder
+        from wildpose.synth.composite import composite, load_posed_rgbd
+        from wildpose.synth.sequence import generate
+        from wildpose.synth.writer import write_tum
+
+        if args.threads:
+            torch.set_num_threads(args.threads)
         OutputFolder(args.out, overwrite=args.overwrite, marker="info.json",
                      inputs=[args.composite]).check()  # before the rendering, not after
         static = args.static if args.static is not None else (0 if args.composite else SceneConfig().static_objects)

@@ -8,10 +8,19 @@ See :class:`SceneConfig` for every option, :func:`composite` for real background
 :func:`write_tum` for the on-disk layout.
 """
 
-from wildpose.synth.composite import composite, load_posed_rgbd
-from wildpose.synth.config import PhotometricConfig, SceneConfig
-from wildpose.synth.sequence import SynthSequence, generate
-from wildpose.synth.writer import write_tum
+import importlib
+
+# Each public name and the module that defines it, imported on first use: the generator
+# needs torch and OpenCV, its config does not, so wp-synth --help starts at once.
+_HOMES = {"composite": "composite", "load_posed_rgbd": "composite", "PhotometricConfig": "config",
+          "SceneConfig": "config", "SynthSequence": "sequence", "generate": "sequence",
+          "write_tum": "writer"}
 
 __all__ = ["PhotometricConfig", "SceneConfig", "SynthSequence", "composite", "generate",
            "load_posed_rgbd", "write_tum"]
+
+
+def __getattr__(name: str):
+    if name not in _HOMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_HOMES[name]}"), name)
