@@ -29,10 +29,7 @@ class FlowConfig:
             ``p + f(p)`` in frame j (:func:`patch_zncc`) is at least this; -1 disables it.
             The forward-backward check alone is circular for guided flows: where DIS finds
             no residual, both directions return the guide, and a guide from a wrong geometry
-            passes it (hololens with wp-pose's poses: 98-100 % of the step >= 4 vectors that
-            passed were more than 10 px off, BENCHMARKS.md); the patch correlation looks at
-            the images only. At 0.6, 80 % of hololens' step >= 4 vectors with the true
-            poses' guide that pass both checks are within 3 px.
+            passes it; the patch correlation looks at the images only.
         zncc_patch: odd patch size in pixels.
     """
 
@@ -63,7 +60,7 @@ class CVDConfig:
             need few pixels).
         stage2_iters, stage2_lr: Adam over per-pixel log disparity and u (MegaSaM: 400
             iterations at 5e-3 on disparity; fewer here, for speed, with a higher rate on
-            log disparity and a cosine decay; BENCHMARKS.md has the accuracy at this setting).
+            log disparity and a cosine decay).
         lr_final: final learning rate as a fraction of the initial one (cosine decay).
         target_refresh: the pair targets (frame j's disparity at the flow target) and the
             gradient-matching weights are re-computed every this many iterations.
@@ -73,9 +70,7 @@ class CVDConfig:
             sensitive to relief (at fx = 250 px a log-depth slope of 2 % per pixel is a
             tilt of about 80 degrees), so it pins whatever shape error the start has: the
             interpolation and noise of BA disparity upsampled from 1/8 resolution, and a
-            depth prior's smooth warps (with a simulated mono-depth prior, delta1.25 0.97 /
-            0.99 at 0 against 0.88 / 0.90 at 5 and 0.91 / 0.92 at 1; with the BA start
-            the benchmarks lose most of their gain at 5; BENCHMARKS.md).
+            depth prior's smooth warps.
         si_scale: kappa of the scale-invariant prior ``var(g) + kappa * mean(g)^2`` per frame
             (``g`` = log disparity minus its reference). MegaSaM's kappa = 0 leaves a frame's
             scale free, so a frame that no flow constrains drifts at Adam's step size on

@@ -43,10 +43,9 @@ class DISFlow:
     With an initial flow f0, DIS (:func:`wildpose.frontend.dis.dis_flow`) finds the
     residual r from frame i to frame j warped by f0 (``j'(p) = j(p + f0(p))``), and the flow
     is ``r(p) + f0(p + r(p))``: large camera motions that DIS alone misses become small
-    residuals. This is deliberate rather than passing f0 to DIS as its initial flow:
-    measured against the generator's exact flow and end to end (BENCHMARKS.md), the
-    residual form gave the lower endpoint errors in most pairs, and a guide that is wrong in
-    one region disturbed the flow around that region less.
+    residuals. This is deliberate rather than passing f0 to DIS as its initial flow: the
+    residual form gives lower endpoint errors, and a guide that is wrong in one region
+    disturbs the flow around that region less.
 
     Args:
         preset: ``"ultrafast"``, ``"fast"`` or ``"medium"`` (default; the best quality of the three).

@@ -85,9 +85,7 @@ class DepthStageConfig:
         every: depth for every ``every``-th frame of the pose folder only (positions 0,
             every, 2 every, ...). Tracking all frames and computing depth for a subset
             gives the subset better poses than tracking the subset alone: small baselines
-            are what the tracker needs (hololens-000, depth on every 10th frame: Abs.Rel
-            0.58 -> 0.27 with all frames tracked, 0.66 -> 0.57 with only those 38 tracked;
-            BENCHMARKS.md).
+            are what the tracker needs.
         save_init: also store the optimiser's starting depth (``init_depth``) in
             ``depth.npz``, to see what the consistency optimisation changed (the depth
             benchmark scores both).

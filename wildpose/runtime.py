@@ -16,8 +16,7 @@ def tune_allocator() -> bool:
 
     Every BA step and flow update allocates and frees tensors of several MB. Above the
     default mmap threshold each of them is a fresh mapping whose pages fault in
-    zero-filled on first touch, which costs more than the arithmetic: a window BA step on
-    hololens-000 went 64 -> 45 ms with this (BENCHMARKS.md). The price is that the
+    zero-filled on first touch, which can cost more than the arithmetic. The price is that the
     process's resident memory stays near its peak. Returns False, changing nothing, where
     the C library is not glibc.
     """

@@ -63,29 +63,19 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
                     help="no loop-closure edges between revisited places")
     ap.add_argument("--frontend-thresh", type=positive_float, default=None, metavar="D",
                     help="frame distance (1/8-res px) up to which a new keyframe gets edges to "
-                         "older ones (default 32; on KITTI 24 and 32 differ less than runs from "
-                         "different start frames do, on handheld video 24 measured worse; "
-                         "BENCHMARKS.md)")
+                         "older ones (default 32)")
     ap.add_argument("--backend-damping", type=positive_float, default=None, metavar="F",
                     help="factor on the disparity damping in the global BAs, for every video "
                          "(default: 1, and 0.1 once the keyframes travel within 15 degrees of "
-                         "their optical axis, as a car's camera does: 0.1 measured better on "
-                         "KITTI 06 and worse on handheld video and on the generated dynamic "
-                         "scenes' masks; BENCHMARKS.md)")
+                         "their optical axis, as a car's camera does)")
     ap.add_argument("--match-exposure", action="store_true",
                     help="match each flow pair's exposure before DIS (classical frontend), for "
-                         "cameras whose exposure changes from frame to frame: measured better on "
-                         "handheld indoor video (hololens-000 segments, three draws), worse on "
-                         "driving video (KITTI 06) and on the generated dynamic scenes' masks; "
-                         "BENCHMARKS.md")
+                         "cameras whose exposure changes from frame to frame")
     ap.add_argument("--flow-resolution", choices=["auto", "half", "full"], default="auto",
-                    help="resolution of the classical frontend's DIS flow: full measured more "
-                         "accurate on all four benches (hololens-000, KITTI 06, the generated "
-                         "dynamic and static scenes) at about half the speed, and most on "
-                         "driving video; auto (default) is full for a camera whose warm-up "
-                         "keyframes travel within 5 degrees of their optical axis, as a car's "
-                         "does, and half otherwise (BENCHMARKS.md, twenty-first and "
-                         "twenty-third sessions)")
+                    help="resolution of the classical frontend's DIS flow: full is more accurate "
+                         "at about half the speed; auto (default) is full for a camera whose "
+                         "warm-up keyframes travel within 5 degrees of their optical axis, as a "
+                         "car's does, and half otherwise")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing output folder of an earlier run")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -3,7 +3,7 @@
 Examples::
 
     wp-synth --motion orbital --dynamic 3 --frames 120 --seed 7 --out DIR
-    wp-synth --composite ../shared/data/hololens-000 --frames 60 --dynamic 2 --out DIR
+    wp-synth --composite RGBD_DIR --frames 60 --dynamic 2 --out DIR
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ Examples::
 
 Clips are rendered on the fly by the synthetic generator unless ``--data`` names posed
 RGB-D folders: the TUM layout (rgb.txt, depth.txt, groundtruth.txt, intrinsics.txt,
-optional masks/: what ``wp-synth`` writes) or the hololens-000 one (rgb/, depth/ in mm,
+optional masks/: what ``wp-synth`` writes) or the posed RGB-D one (rgb/, depth/ in mm,
 poses.txt, K.txt). Rendering a 384x512 clip takes seconds of a CPU core: give a GPU run
 ``--workers`` (processes that render ahead; the same clips as without).
 

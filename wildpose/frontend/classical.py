@@ -41,12 +41,7 @@ class DISConfig:
     """DIS runs at working resolution / downsample (1, 2 or 4)."""
     forward_downsample: int | None = 1
     """``downsample`` for a camera that travels along its optical axis (None: keep it;
-    :meth:`DISFlowOperator.for_forward_motion`). Full resolution is better on every bench
-    at about half the speed, and most where the camera moves forward: KITTI 06 frames
-    0:51 in three draws, 0.30 / 0.34 / 0.84 -> 0.12 / 0.21 / 0.11 m, and of ten start and
-    end ranges in each draw, 14 of 30 over 0.5 m -> 1 (on an earlier machine: 0.36 / 0.47 /
-    0.48 -> 0.06 / 0.16 / 0.09 m); hololens-000's median over six draws only 0.34 -> 0.30
-    m, within its spread (BENCHMARKS.md, twenty-first and twenty-third sessions).
+    :meth:`DISFlowOperator.for_forward_motion`): full resolution, at about half the speed.
     Under forward motion the parallax is small near the direction of travel, and that
     is where the depth, and so the scale, is decided."""
     fb_sigma: float = 1.0
@@ -58,9 +53,8 @@ class DISConfig:
     from those its flow was initialised with."""
     anchored_keep: float = 0.9
     """On an anchored edge (:meth:`DISFlowOperator.anchor`), a recomputed flow replaces the
-    current one only if its mean confidence reaches this fraction of the current one's.
-    (For all edges, this made KITTI 0.73 -> 1.49 m at 0.9 and 13 m at 0.3: ordinary
-    refreshes must follow the geometry.)"""
+    current one only if its mean confidence reaches this fraction of the current one's
+    (other edges always take the recomputed flow: they must follow the geometry)."""
     damping: float = 1e-3
     """Constant disparity damping eta."""
     workers: int = 2
@@ -69,12 +63,8 @@ class DISConfig:
     match_exposure: bool = False
     """Give DIS each pair's second image at the first one's exposure (:func:`match_exposure`);
     the confidence keeps the raw images. For cameras that change their exposure from frame
-    to frame: hololens-000's gains between consecutive frames are 0.82-1.18 (5th-95th
-    percentile), and matching them lowered its 8-segment mean ATE in each of three draws
-    (0.111 / 0.131 / 0.150 -> 0.098 / 0.095 / 0.096 m). Off by default because it cost
-    KITTI, whose exposure is constant: under forward motion the start's overlap is a poor
-    sample and the matched gain is 9-14 % off. It also lowered the generated dynamic
-    scenes' mask IoU (0.61 -> 0.58; BENCHMARKS.md, sixteenth session)."""
+    to frame; off by default, because where the exposure is constant the gain estimated
+    from a roughly aligned pair only adds error."""
 
     def at_downsample(self, downsample: int) -> "DISConfig":
         """These settings with DIS at working resolution / ``downsample``; ``fb_sigma``, in

@@ -5,8 +5,8 @@ File formats (metres = stored value / scale; 0 = missing):
 
 - ``.npy``: an [H, W] float array (default scale 1: metres);
 - ``.npz``: the array named ``depth``, else the first array (default scale 1);
-- ``.png``: 16-bit [H, W] (default scale 1000: millimetres, e.g. HoloLens / ScanNet /
-  7-Scenes). TUM RGB-D and Bonn store 5000 per metre: their PNGs are read with 5000 when
+- ``.png``: 16-bit [H, W] (default scale 1000: millimetres, the common RGB-D convention).
+  The TUM RGB-D layout stores 5000 per metre: its PNGs are read with 5000 when
   the prior is a TUM folder (one holding ``depth.txt``) *or* that folder's ``depth/``
   subfolder (its parent holds a ``depth.txt`` listing the files in it). Pass ``scale`` to
   override the default for every file.

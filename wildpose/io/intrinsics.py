@@ -9,7 +9,7 @@ Accepted inputs of :func:`parse_intrinsics`:
 
 - values: ``fx fy cx cy`` (each string may itself hold several numbers separated by
   spaces or commas), optionally followed by distortion coefficients;
-- a ``.txt`` file with the same numbers, or a 3x3 camera matrix ``K`` (e.g. HoloLens
+- a ``.txt`` file with the same numbers, or a 3x3 camera matrix ``K`` (e.g. a
   ``K.txt``), or a 3x4 projection matrix ``P = K [I | t]`` on the first line (e.g. KITTI
   ``calib.txt``, one matrix per camera, optionally labelled ``P0: ...``: the first is used).
   ``#`` starts a comment;

@@ -31,7 +31,7 @@ _REAL_DEPTH_RTOL = 0.03
 
 
 def posed_rgbd_listing(root: str | Path) -> tuple[list[Path], list[Path], np.ndarray, np.ndarray]:
-    """The files of a posed RGB-D sequence in the hololens-000 layout, unread.
+    """The files of a posed RGB-D sequence (``rgb/``, ``depth/`` in mm, ``poses.txt``, ``K.txt``), unread.
 
     Layout: ``rgb/*.jpg|png`` and ``depth/*.png`` (uint16, 0 = missing), matched by sorted
     order; ``poses.txt``: one camera-to-world 4x4 matrix per line (16 numbers, row-major);
@@ -61,7 +61,7 @@ def posed_rgbd_listing(root: str | Path) -> tuple[list[Path], list[Path], np.nda
 
 def load_posed_rgbd(root: str | Path, start: int = 0, count: int | None = None,
                     stride: int = 1, depth_scale: float = 1000.0):
-    """Reads a static RGB-D sequence in the hololens-000 layout (:func:`posed_rgbd_listing`).
+    """Reads a static posed RGB-D sequence (:func:`posed_rgbd_listing`).
 
     Args:
         root: sequence folder.

@@ -1,8 +1,7 @@
 """Motion blur per frame: where the weight-free frontend's poses are least reliable.
 
 DIS fits a blurred frame's smear rather than the scene, with a confidence that does not
-see it (BENCHMARKS.md, fourteenth and fifteenth sessions): on hololens-000 the scale
-drift of the full video is made across its blurred head turns. The tracker measures each
+see it, so a video's scale drifts most across its blurred stretches. The tracker measures each
 frame's sharpness as it streams past, and the output names the blurred stretches so that
 a user knows which poses (and depth) to trust least.
 """
@@ -31,9 +30,7 @@ def blurred_frames(sharpness: np.ndarray, ratio: float = 0.5, window: int = 61) 
     of the ``window`` frames centred on them (fewer at the ends).
 
     Relative to the neighbours, so a video that is soft throughout, or a stretch of blank
-    wall, is not flagged; a frame far softer than the frames around it is. On hololens-000,
-    0.5 of a 61-frame median flags 45 of 373 frames, most of them in the head turns
-    (129-142, 224-236, 263-271, 331-351); on KITTI 06's first 51 frames, none.
+    wall, is not flagged; a frame far softer than the frames around it is.
     """
     s = np.asarray(sharpness, dtype=np.float64)
     if s.ndim != 1:

@@ -1,9 +1,9 @@
 """Sparse two-view placement of a new keyframe: the starting point of its dense refinement.
 
 Dense flow refined from the induced flow (the weight-free operator) converges only when the
-starting pose is in the right basin. A handheld camera turns by up to ~15 degrees between
-frames (hololens-000) and a car moves more than a metre (KITTI), far beyond what a
-constant-velocity guess predicts. So corners of the newest keyframe are tracked into the new
+starting pose is in the right basin. A handheld camera can turn by about 15 degrees between
+keyframes and a car move more than a metre, far beyond what a constant-velocity guess
+predicts. So corners of the newest keyframe are tracked into the new
 one (pyramidal Lucas-Kanade, forward-backward checked), lifted to 3-D with that keyframe's
 current disparity, and the new pose is solved by PnP with RANSAC. Unlike an essential
 matrix this stays determined under pure rotation and keeps the map's scale. Corners and LK
@@ -59,8 +59,7 @@ class TwoViewConfig:
     loop_ratio: float = 0.8
     """Lowe's ratio test on the ORB matches of a revisit."""
     loop_min_inliers: int = 40
-    """PnP inliers that confirm a revisit. On hololens-000, ORB matches between the true
-    revisit 356 / 246-248 give 52-117 fundamental-matrix inliers, unrelated views at most 15."""
+    """PnP inliers that confirm a revisit (unrelated views reach far fewer)."""
 
 
 @dataclass

@@ -11,7 +11,7 @@ Two sources give the same :class:`RawClip`:
 - :class:`FolderClips`: posed RGB-D folders: the TUM layout (``rgb.txt``, ``depth.txt``,
   ``groundtruth.txt``, ``intrinsics.txt``; optional ``masks/``), e.g. the output of
   ``wp-synth``, or TUM RGB-D / Bonn sequences given an ``intrinsics.txt``; or the
-  hololens-000 layout (``rgb/``, ``depth/``, ``poses.txt``, ``K.txt``). A folder's masks
+  posed RGB-D layout (``rgb/``, ``depth/``, ``poses.txt``, ``K.txt``). A folder's masks
   are per frame, so an edge's mask is its source frame's; a folder without masks counts
   as static.
 
@@ -35,7 +35,7 @@ from torch import Tensor
 from ..errors import InputError, MissingInputError
 from ..geometry.lie import se3_from_matrix, se3_inv
 from ..io.frames import nearest_timestamps, read_tum_listing
-from ..io.intrinsics import parse_intrinsics
+from ..io.intrinsics import crop_intrinsics, parse_intrinsics, resize_intrinsics
 from ..io.outputs import read_tum
 from ..tracker.edges import frame_distance
 
@@ -116,9 +116,8 @@ def disparity8(depth: np.ndarray) -> Tensor:
 
 
 def _eighth(intrinsics) -> Tensor:
-    """Intrinsics at 1/8 resolution (pixel centres at integer coordinates)."""
-    fx, fy, cx, cy = (float(v) for v in intrinsics)
-    return torch.tensor([fx / 8, fy / 8, (cx + 0.5) / 8 - 0.5, (cy + 0.5) / 8 - 0.5])
+    """Intrinsics [4] float32 at 1/8 resolution, computed in float64 (pixel-centre rule)."""
+    return torch.tensor(resize_intrinsics(intrinsics, 1 / 8).tolist())
 
 
 def sample_frames(c2w: np.ndarray, disps8: Tensor, intrinsics, count: int,
@@ -240,7 +239,7 @@ def _tum_sequence(folder: Path, max_dt: float) -> dict:
 
 
 def _posed_rgbd_sequence(folder: Path) -> dict:
-    """A folder in the hololens-000 layout (depth in millimetres, no masks)."""
+    """A folder in the posed RGB-D layout (depth in millimetres, no masks)."""
     from ..synth.composite import posed_rgbd_listing
 
     rgb, depth, c2w, intrinsics = posed_rgbd_listing(folder)
@@ -251,7 +250,7 @@ def _posed_rgbd_sequence(folder: Path) -> dict:
 class FolderClips:
     """Clips from posed RGB-D folders: the TUM layout (see the module docstring; depth PNGs
     at 5000 per metre, frames the rgb.txt entries with a depth map and a pose within
-    ``max_dt`` seconds), or the hololens-000 layout (``rgb/``, ``depth/`` in millimetres,
+    ``max_dt`` seconds), or the posed RGB-D layout (``rgb/``, ``depth/`` in millimetres,
     ``poses.txt`` camera-to-world, ``K.txt``). A folder is chosen uniformly per clip.
     """
 
@@ -359,8 +358,7 @@ def prepare_clip(raw: RawClip, config: ClipConfig, rng: np.random.Generator) -> 
     hs, ws = max(H, int(round(h0 * s))), max(W, int(round(w0 * s)))
     sy, sx = hs / h0, ws / w0
     y0, x0 = (hs - H) // 2, (ws - W) // 2
-    fx, fy, cx, cy = (float(v) for v in raw.intrinsics)
-    k = np.array([fx * sx, fy * sy, (cx + 0.5) * sx - 0.5 - x0, (cy + 0.5) * sy - 0.5 - y0])
+    k = crop_intrinsics(resize_intrinsics(raw.intrinsics, sx, sy), top=y0, left=x0)
 
     def fit(a: np.ndarray, interp) -> np.ndarray:
         return cv2.resize(a, (ws, hs), interpolation=interp)[y0:y0 + H, x0:x0 + W]

@@ -1,5 +1,5 @@
 """The paper's three-stage training curriculum for the learned update operator and the
-motion-mask detector (supplement, "Additional Training Details"; anchors.md).
+motion-mask detector (supplement, "Additional Training Details").
 
 - ``static``: the adapters and the update operator, on static clips, losses on pose, induced
   flow and residual (Adam, lr 1.5e-3, batch 3, 200K iterations in the paper);
