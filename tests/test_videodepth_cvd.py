@@ -8,7 +8,8 @@ from _videodepth_data import hololens_clip
 from scipy import ndimage
 
 from eval.metrics import depth_metrics
-from videodepth.cvd import CVDConfig, _PairTerms, _Priors, align_prior_scale, optimize_depth
+from videodepth.cvd import CVDConfig, align_prior_scale, optimize_depth
+from videodepth.cvd_terms import PairTerms, Priors
 from videodepth.flow import DISFlow, FlowConfig, StepFlows, compute_step_flows, fb_valid, geometric_flow, patch_zncc
 from videodepth.metrics import simulate_ba_init, simulate_mono_depth, temporal_consistency
 from wildpose.errors import InputError
@@ -30,7 +31,7 @@ def test_closed_form_gradients_match_finite_differences():
     cfg = CVDConfig(w_normal=5.0)  # every prior term
     K = torch.tensor([20.0, 20.0, 8.0, 6.0])
     y0 = torch.randn(n, h, w) * 0.1
-    pr = _Priors(y0, torch.rand(n, h, w), K, cfg)
+    pr = Priors(y0, torch.rand(n, h, w), K, cfg)
     for k in ("y0", "alpha", "au", "av"):
         setattr(pr, k, getattr(pr, k).double())
     pr.n0 = [t.double() for t in pr.n0]
@@ -48,7 +49,7 @@ def test_closed_form_gradients_match_finite_differences():
     flow = rng.normal(-1, 0.5, (n - 1, h, w, 2)).astype(np.float32)
     valid = np.ones((n - 1, h, w), bool)
     valid[:, :, -2:] = valid[:, -1] = False
-    pt = _PairTerms([StepFlows(1, flow, flow, valid, valid)], c2w, K, torch.ones(n, h, w),
+    pt = PairTerms([StepFlows(1, flow, flow, valid, valid)], c2w, K, torch.ones(n, h, w),
                     torch.full((n, h, w), 0.5), 1, CVDConfig(gate_px=1e9))
     for k in ("fu", "fv", "Au", "Bu", "Av", "Bv", "az", "tz", "weight"):
         setattr(pt, k, getattr(pt, k).double())

@@ -27,11 +27,11 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 import yaml
 
 from ..errors import InputError, MissingInputError
@@ -143,7 +143,8 @@ def resize_intrinsics(intrinsics, sx: float, sy: float | None = None):
     cv2.resize, torch ``align_corners=False``). A torch tensor stays a tensor of its dtype;
     anything else becomes a float64 array."""
     sy = sx if sy is None else sy
-    if isinstance(intrinsics, torch.Tensor):
+    torch = sys.modules.get("torch")  # a tensor implies torch is loaded: no import needed here
+    if torch is not None and isinstance(intrinsics, torch.Tensor):
         fx, fy, cx, cy = intrinsics.unbind(-1)
         stack = torch.stack
     else:

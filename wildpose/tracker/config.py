@@ -173,9 +173,16 @@ class TrackerConfig:
     """Warn that consecutive frames barely overlap when at least this many new keyframes,
     and more than half of them, could not be placed from corners."""
     warmup: WarmupConfig = field(default_factory=WarmupConfig)
+    """The first keyframes, optimised together before the window starts."""
     window: WindowConfig = field(default_factory=WindowConfig)
+    """The frontend's sliding window."""
     loop: LoopConfig = field(default_factory=LoopConfig)
+    """Loop closure."""
     backend: BackendConfig = field(default_factory=BackendConfig)
+    """The periodic and final global BAs."""
     filler: FillerConfig = field(default_factory=FillerConfig)
+    """Poses and masks of the frames between keyframes."""
     blur: BlurConfig = field(default_factory=BlurConfig)
+    """The motion-blur report."""
     forward: ForwardConfig = field(default_factory=ForwardConfig)
+    """Detection of, and settings for, a camera that travels forward."""
