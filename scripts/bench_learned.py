@@ -37,9 +37,10 @@ def _parse(argv=None):
     p.add_argument("--edges", type=int, default=4, help="edges decoded and updated per batch")
     p.add_argument("--iters", type=int, default=3, help="update iterations timed")
     p.add_argument("--corr", default="volume", choices=["volume", "features"])
-    p.add_argument("--no-amp", action="store_true", help="float32 on CUDA too")
+    p.add_argument("--precision", default="release", choices=["release", "bfloat16", "float32"],
+                   help="number formats on CUDA (LearnedFrontendConfig.precision)")
     p.add_argument("--weights", help="wildpose_v0.pth (default: random weights)")
-    p.add_argument("--backbone", help="MASt3R checkpoint (default: random weights)")
+    p.add_argument("--backbone", help="MASt3R checkpoint (default: the one in --weights)")
     p.add_argument("--tiny", action="store_true", help="tiny configuration (smoke test)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     return p.parse_args(argv)
@@ -59,9 +60,9 @@ def main(argv=None) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
-    cfg = LearnedFrontendConfig(amp=not args.no_amp, corr=args.corr)
+    cfg = LearnedFrontendConfig(precision=args.precision, corr=args.corr)
     torch.manual_seed(0)
-    if args.weights and args.backbone:
+    if args.weights:
         op, mk = build_learned_frontend(args.weights, args.backbone, device, cfg)
     else:
         net_cfg = WildPoseConfig.tiny() if args.tiny else WildPoseConfig()
@@ -116,10 +117,10 @@ def main(argv=None) -> dict:
         "corr_init_ms_per_edge": round(corr_ms / args.edges, 1),
         "peak_mem_mb": round(peak, 1),
         "device": name,
-        "amp": device.type == "cuda" and cfg.amp,
+        "precision": args.precision if device.type == "cuda" else "float32",
         "height": args.height, "width": args.width, "frames": n, "edges": args.edges,
         "iters": args.iters, "corr": args.corr,
-        "weights": "checkpoints" if args.weights and args.backbone else
+        "weights": "checkpoints" if args.weights else
                    ("random (tiny)" if args.tiny else "random (full size)"),
         "torch": torch.__version__,
     }

@@ -81,8 +81,8 @@ def main(argv=None) -> int:
     prepare_s = (time.perf_counter() - t) / len(clips)
     clips = [c.to(device) for c in clips]
 
-    operator, masker = learned_frontend(backbone, net, device,
-                                        LearnedFrontendConfig(checkpoint=cfg.checkpoint))
+    operator, masker = learned_frontend(backbone, net, device, LearnedFrontendConfig(
+        checkpoint=cfg.checkpoint, precision="bfloat16"))  # as wp-train runs
     params = [p for n, p in net.named_parameters() if n.split(".")[0] in STAGES[args.stage].trains]
     optimizer = torch.optim.Adam(params, lr=1e-4)
     if device.type == "cuda":

@@ -146,7 +146,7 @@ def test_corr_window_values_at_integer_coordinates():
     for a in range(5):
         for b in range(5):
             x, y = 4 + a - r, 3 + b - r
-            expected = (f1[p[0], :, p[1], p[2]] * f2[p[0], :, y, x]).sum() / math.sqrt(8)
+            expected = (f1[p[0], :, p[1], p[2]] / 4 * f2[p[0], :, y, x] / 4).sum()
             torch.testing.assert_close(out[p[0], a * 5 + b, p[1], p[2]], expected)
 
 
@@ -228,19 +228,21 @@ def test_full_size_backbone_matches_published_key_list():
     assert published["dec_blocks2.11.cross_attn.projk.weight"] == (768, 768)
 
 
-def test_full_size_networks_match_kept_key_list():
+def test_full_size_networks_match_the_release_key_list():
     with torch.device("meta"):
         net = WildPoseNet()
     kept = expected_keys("wildpose_v0")
+    assert len(kept) == 130
     report = check_state_dict(net, kept)
     assert report.ok, str(report)
     # DROID's UpdateModule names and sizes (4 levels x 7 x 7 window = 196 planes).
     assert kept["update.corr_encoder.0.weight"] == (128, 196, 1, 1)
     assert kept["update.gru.convz.weight"] == (128, 128 + 128 + 128 + 64, 3, 3)
     assert kept["update.agg.upmask.0.weight"] == (576, 128, 1, 1)
-    assert kept["flow_adapter.proj.weight"] == (256, 1024, 1, 1)
-    assert kept["context_adapter.out.weight"] == (256, 256, 1, 1)
-    assert kept["mask_head.reassemble.0.0.weight"] == (96, 1024, 1, 1)
+    assert kept["fnet.conv1.weight"] == (256, 1024, 1, 1)
+    assert kept["cnet.conv2.weight"] == (256, 256, 1, 1)
+    assert kept["motion_mask_detector.dpt.act_postprocess.0.0.weight"] == (96, 1024, 1, 1)
+    assert kept["motion_mask_detector.dpt.head.2.weight"] == (1, 128, 1, 1)
 
 
 def _published_mast3r_state_dict() -> dict[str, torch.Tensor]:
@@ -282,8 +284,8 @@ def test_full_size_networks_save_and_load_strictly(tmp_path):
     sd0, sd1 = net.state_dict(), loaded.state_dict()
     assert sd0.keys() == sd1.keys()
     assert all(torch.equal(sd0[k], sd1[k]) for k in sd0)
-    # A DataParallel-style file ('module.' prefix, no config) loads through the key map;
-    # a misshaped key is refused by name.
+    # A DataParallel-style file ('module.' prefix, no config) loads; a misshaped key is
+    # refused by name.
     sd = {f"module.{k}": v for k, v in sd0.items()}
     torch.save(sd, tmp_path / "dp.pth")
     again = load_wildpose_net(tmp_path / "dp.pth")

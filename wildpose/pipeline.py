@@ -49,7 +49,11 @@ class PoseConfig:
     weights: str | None = None
     """wildpose_v0.pth, for the learned frontend."""
     backbone: str | None = None
-    """MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth, for the learned frontend."""
+    """MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth, for the learned frontend (not
+    needed when ``weights`` holds the release's ``feature_extractor.*`` backbone)."""
+    precision: str = "release"
+    """Number formats of the learned frontend on CUDA
+    (:attr:`wildpose.frontend.learned.LearnedFrontendConfig.precision`)."""
     device: str = "cpu"
     target_area: int = 384 * 512
     """Working resolution: H * W about this, aspect kept."""
@@ -68,12 +72,12 @@ def _frontend(cfg: PoseConfig) -> tuple[UpdateOperator, MotionMasker]:
     if cfg.frontend == "classical":
         return DISFlowOperator(cfg.dis), ResidualMotionMasker(cfg.mask)
     if cfg.frontend == "learned":
-        if not cfg.weights or not cfg.backbone:
-            raise InputError("the learned frontend needs --weights (wildpose_v0.pth) and "
-                             "--backbone (the MASt3R checkpoint)")
-        from .frontend.learned import build_learned_frontend
+        if not cfg.weights:
+            raise InputError("the learned frontend needs --weights (wildpose_v0.pth)")
+        from .frontend.learned import LearnedFrontendConfig, build_learned_frontend
 
-        return build_learned_frontend(cfg.weights, cfg.backbone, device=cfg.device)
+        return build_learned_frontend(cfg.weights, cfg.backbone, device=cfg.device,
+                                      config=LearnedFrontendConfig(precision=cfg.precision))
     raise InputError(f"unknown frontend {cfg.frontend!r}; choose classical or learned")
 
 

@@ -46,8 +46,15 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
     ap.add_argument("--frontend", choices=["classical", "learned"], default="classical",
                     help="classical: weight-free (DIS flow, geometric motion masks); learned: "
                          "the paper's networks (--weights, --backbone)")
-    ap.add_argument("--weights", help="wildpose_v0.pth (learned frontend)")
-    ap.add_argument("--backbone", help="MASt3R checkpoint (learned frontend)")
+    ap.add_argument("--weights", help="wildpose_v0.pth (learned frontend); a file that holds the "
+                                      "MASt3R backbone too (feature_extractor.*) needs no --backbone")
+    ap.add_argument("--backbone", help="MASt3R checkpoint (learned frontend); used instead of a "
+                                       "backbone inside --weights")
+    ap.add_argument("--precision", choices=["release", "bfloat16", "float32"], default="release",
+                    help="number formats of the learned frontend on CUDA (the CPU runs float32): "
+                         "release: as the published code, the update step in float16 autocast, "
+                         "the MASt3R decoder and mask head in float32; bfloat16: every network "
+                         "in bfloat16 autocast; float32: no autocast")
     ap.add_argument("--device", default="cpu",
                     help="torch device (cpu, cuda, cuda:1, ...) of the learned frontend and of "
                          "wp-depth's depth optimiser; the classical frontend runs on the CPU")
@@ -89,7 +96,7 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
 
 def pose_config(args) -> PoseConfig:
     cfg = PoseConfig(frontend=args.frontend, weights=args.weights, backbone=args.backbone,
-                     device=args.device, threads=args.threads or None)
+                     precision=args.precision, device=args.device, threads=args.threads or None)
     cfg.tracker.use_masks = not args.no_masks
     cfg.tracker.loop_closure = not args.no_loop_closure
     if args.frontend_thresh is not None:

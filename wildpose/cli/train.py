@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> int:
         from wildpose.errors import InputError
         from wildpose.nets import WildPoseConfig, WildPoseNet
-        from wildpose.nets.checkpoint import load_mast3r_backbone, load_wildpose_net
+        from wildpose.nets.checkpoint import load_mast3r_backbone, load_wildpose_checkpoint, note_backbone_choice
         from wildpose.train import STAGES, ClipConfig, FolderClips, SynthClips, TrainConfig, train
         from wildpose.train.trainer import run_net_config
 
@@ -108,7 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.resume:
             net = WildPoseNet(run_net_config(args.out))
         elif args.init:
-            net = load_wildpose_net(args.init)
+            init = load_wildpose_checkpoint(args.init, backbone=False)
+            if init.has_backbone:
+                note_backbone_choice(args.backbone, args.init)
+            net = init.net
         else:
             net = WildPoseNet(WildPoseConfig() if args.net_size == "full" else WildPoseConfig.tiny())
         metrics = train(net, backbone, source, args.out, cfg, device=args.device,

@@ -12,8 +12,11 @@ Both networks share one frozen backbone through :class:`MASt3RFeatures`, which e
 keyframe image once (the operator's and the masker's ``encode`` of the same image tensor hit
 its cache). Working images are [3, H, W] in [0, 1] with H, W multiples of 8; the backbone
 needs multiples of 16, so images are padded (replicated border) on the bottom / right and
-the 1/8-resolution outputs cropped back to (H / 8, W / 8). On CUDA the networks run under
-autocast (bfloat16 by default); every output is float32 (or the dtype of ``coords``).
+the 1/8-resolution outputs cropped back to (H / 8, W / 8). Number formats on CUDA follow
+:attr:`LearnedFrontendConfig.precision` (by default the release's: the operator's encoder
+pass, adapters and update step under float16 autocast, the mask pairs' encoder, decoder and
+mask head in float32); the CPU runs float32. Every output is float32 (or the dtype of
+``coords``).
 
 Damping is aggregated over the edges of one ``update`` call that share a source frame, as
 in DROID-SLAM; the source frame is identified by ``frames_i["index"]`` (keyframe index per
@@ -35,7 +38,12 @@ import torch.utils.checkpoint
 from torch import Tensor
 
 from ..errors import InputError, MissingInputError, MissingPackageError
-from ..nets.checkpoint import CheckpointMismatchError, load_mast3r_backbone, load_wildpose_net
+from ..nets.checkpoint import (
+    CheckpointMismatchError,
+    load_mast3r_backbone,
+    load_wildpose_checkpoint,
+    note_backbone_choice,
+)
 from ..nets.corr import build_corr_pyramid, lookup_corr_features, lookup_corr_pyramid, pool_features
 from ..nets.mast3r import MASt3RBackbone
 from ..nets.model import WildPoseNet
@@ -44,20 +52,43 @@ from .base import DepthPrior, EdgeUpdate, Features, MotionMasker, UpdateOperator
 
 __all__ = ["LearnedFrontendConfig", "MASt3RFeatures", "LearnedUpdateOperator",
            "LearnedMotionMasker", "MoGe2DepthPrior", "MissingPackageError", "moge_missing",
-           "learned_frontend", "build_learned_frontend"]
+           "learned_frontend", "build_learned_frontend", "PRECISIONS", "autocast_dtype"]
+
+PRECISIONS = ("release", "bfloat16", "float32")
+"""Choices of :attr:`LearnedFrontendConfig.precision`."""
+
+
+def autocast_dtype(precision: str, device_type: str, part: str) -> torch.dtype | None:
+    """The autocast dtype of one part of the networks, None for plain float32.
+
+    ``part`` is "operator" (the encoder pass whose tokens feed the adapters, the adapters,
+    the update step) or "mask" (the encoder pass, pair decoder and mask head of the motion
+    masks). Off CUDA everything is float32.
+    """
+    if precision not in PRECISIONS:
+        raise InputError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    if part not in ("operator", "mask"):
+        raise InputError(f"autocast part must be 'operator' or 'mask', got {part!r}")
+    if device_type != "cuda" or precision == "float32":
+        return None
+    if precision == "bfloat16":
+        return torch.bfloat16
+    return torch.float16 if part == "operator" else None
 
 
 @dataclass
 class LearnedFrontendConfig:
     """Run-time settings of the learned frontend."""
 
-    amp: bool = True
-    """Mixed precision (autocast) on CUDA; ignored on the CPU, which runs float32."""
-    amp_dtype: str = "bfloat16"
-    """"bfloat16" or "float16"."""
+    precision: str = "release"
+    """Number formats on CUDA (the CPU always runs float32). "release": as the public
+    release runs, the operator (its encoder pass, adapters, update step) under float16
+    autocast and the motion masks (encoder pass, decoder, mask head) in float32; "bfloat16":
+    every network under bfloat16 autocast; "float32": no autocast."""
     corr: str = "volume"
     """"volume": DROID's precomputed correlation pyramid per edge (~50 MB per edge at
-    384x512 in float32, half that on CUDA with amp); "features": evaluated from features at
+    384x512 in float32, half that (float16) when the operator runs under autocast);
+    "features": evaluated from features at
     every lookup (no per-edge memory, several times slower lookups on a CPU; for many edges
     on a small machine). Both give the same values."""
     edge_chunk: int = 8
@@ -92,29 +123,31 @@ class MASt3RFeatures:
                  config: LearnedFrontendConfig | None = None, cache_size: int = 4):
         self.config = config or LearnedFrontendConfig()
         self.device = torch.device(device)
+        self.autocast_dtype("operator")  # an unknown precision is refused here, not mid-run
         self.backbone = backbone.to(self.device).eval().requires_grad_(False)
         self.cache_size = cache_size
-        self._cache: list[tuple[weakref.ref, int, Tensor]] = []
+        self._cache: list[tuple[weakref.ref, int, torch.dtype | None, Tensor]] = []
 
-    def autocast(self):
-        """Autocast context for the networks (a no-op off CUDA or with amp off)."""
-        if self.device.type != "cuda" or not self.config.amp:
-            return nullcontext()
-        dtype = {"bfloat16": torch.bfloat16, "float16": torch.float16}.get(self.config.amp_dtype)
-        if dtype is None:
-            raise InputError(f"amp_dtype must be 'bfloat16' or 'float16', got "
-                             f"{self.config.amp_dtype!r}")
-        return torch.autocast("cuda", dtype=dtype)
+    def autocast_dtype(self, part: str) -> torch.dtype | None:
+        """:func:`autocast_dtype` of ``part`` on this device."""
+        return autocast_dtype(self.config.precision, self.device.type, part)
+
+    def autocast(self, part: str):
+        """Autocast context for ``part`` ("operator" or "mask"; a no-op for float32)."""
+        dtype = self.autocast_dtype(part)
+        return nullcontext() if dtype is None else torch.autocast(self.device.type, dtype=dtype)
 
     @property
     def patch(self) -> int:
         return self.backbone.config.patch_size
 
-    def tokens(self, image: Tensor) -> Tensor:
+    def tokens(self, image: Tensor, part: str) -> Tensor:
         """Encoder tokens [enc_dim, gh, gw] (float32) of a working image [3, H, W] in [0, 1],
-        padded to a multiple of the patch; cached per image tensor."""
-        for ref, version, out in self._cache:
-            if ref() is image and image._version == version:
+        padded to a multiple of the patch, encoded in ``part``'s precision; cached per image
+        tensor and number format (one pass serves both parts when they share it)."""
+        dtype = self.autocast_dtype(part)
+        for ref, version, kind, out in self._cache:
+            if ref() is image and image._version == version and kind == dtype:
                 return out
         p = self.patch
         x = image.to(self.device, torch.float32)[None]
@@ -122,10 +155,10 @@ class MASt3RFeatures:
         if pad_h or pad_w:
             x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
         gh, gw = x.shape[-2] // p, x.shape[-1] // p
-        with torch.no_grad(), self.autocast():
+        with torch.no_grad(), self.autocast(part):
             tok = self.backbone.encode(x)
         out = tok.float()[0].transpose(0, 1).reshape(-1, gh, gw)
-        entry = (weakref.ref(image), image._version, out)
+        entry = (weakref.ref(image), image._version, dtype, out)
         self._cache = [entry] + self._cache[:self.cache_size - 1]
         return out
 
@@ -134,7 +167,7 @@ class MASt3RFeatures:
         grid = tuple(tokens_i.shape[-2:])
         t1 = tokens_i.flatten(2).transpose(1, 2)
         t2 = tokens_j.flatten(2).transpose(1, 2)
-        with torch.no_grad(), self.autocast():
+        with torch.no_grad(), self.autocast("mask"):
             out1, _ = self.backbone.decode(t1, t2, grid, levels)
         return out1
 
@@ -167,11 +200,11 @@ class LearnedUpdateOperator(UpdateOperator):
     def encode(self, image: Tensor) -> Features:
         _check_image(image, "LearnedUpdateOperator.encode")
         h, w = image.shape[1] // 8, image.shape[2] // 8
-        tok = self.features.tokens(image)[None]
+        tok = self.features.tokens(image, "operator")[None]
         ucfg = self.net.config.update
-        with self.features.autocast():
-            fmap = self.net.flow_adapter(tok)
-            ctx = self.net.context_adapter(tok)
+        with self.features.autocast("operator"):
+            fmap = self.net.fnet(tok)
+            ctx = self.net.cnet(tok)
         fmap = fmap[0, :, :h, :w].float()
         hidden, inp = ctx[0, :, :h, :w].float().split([ucfg.hidden_dim, ucfg.context_dim])
         return {"fmap": fmap, "net": torch.tanh(hidden), "inp": torch.relu(inp)}
@@ -186,8 +219,8 @@ class LearnedUpdateOperator(UpdateOperator):
         if self.config.corr == "volume":
             pyramid = build_corr_pyramid(fi, fj, self.net.config.update.corr_levels)
             store = torch.float32
-            if self.features.device.type == "cuda" and self.config.amp:
-                store = torch.float16  # DROID keeps its volumes in half precision
+            if self.features.autocast_dtype("operator") is not None:
+                store = torch.float16  # DROID and the release keep their volumes in half
             state.update({f"corr{k}": v.to(store) for k, v in enumerate(pyramid)})
         return state
 
@@ -212,7 +245,7 @@ class LearnedUpdateOperator(UpdateOperator):
         if groups is None:
             groups = torch.arange(e, device=c.device)
         args = (state["net"], _need(frames_i, "inp", who), corr, motion, groups.to(c.device))
-        with self.features.autocast():
+        with self.features.autocast("operator"):
             if self.config.checkpoint and torch.is_grad_enabled():
                 net, delta, weight, eta, upmask = torch.utils.checkpoint.checkpoint(
                     self.net.update, *args, use_reentrant=False)
@@ -243,7 +276,7 @@ class LearnedMotionMasker(MotionMasker):
     def encode(self, image: Tensor) -> Features:
         _check_image(image, "LearnedMotionMasker.encode")
         # The image size (not the image) is kept: the mask head's output is cropped to it.
-        return {"mast3r_tokens": self.features.tokens(image),
+        return {"mast3r_tokens": self.features.tokens(image, "mask"),
                 "image_hw": torch.tensor(image.shape[-2:])}
 
     def init_edges(self, frames_i: Features, frames_j: Features) -> Features:
@@ -257,8 +290,8 @@ class LearnedMotionMasker(MotionMasker):
         for s in range(0, ti.shape[0], max(1, self.config.edge_chunk)):
             sl = slice(s, s + self.config.edge_chunk)
             tokens = self.features.decode(ti[sl], tj[sl], levels)
-            with self.features.autocast():
-                logits = self.net.mask_head(tokens, grid)
+            with self.features.autocast("mask"):
+                logits = self.net.motion_mask_detector(tokens, grid)
             masks.append(torch.sigmoid(logits[:, 0, :h, :w].float()))
         if not masks:
             return {"mask": ti.new_zeros(0, h, w)}
@@ -282,19 +315,34 @@ def learned_frontend(backbone: MASt3RBackbone, net: WildPoseNet, device: str | t
     return LearnedUpdateOperator(features, net, cfg), LearnedMotionMasker(features, net, cfg)
 
 
-def build_learned_frontend(weights: str | Path, backbone: str | Path,
+def build_learned_frontend(weights: str | Path, backbone: str | Path | None = None,
                            device: str | torch.device = "cpu",
                            config: LearnedFrontendConfig | None = None,
                            allow_partial: bool = False, allow_pickle: bool = False
                            ) -> tuple[LearnedUpdateOperator, LearnedMotionMasker]:
     """Operator and masker from checkpoint files: ``weights`` (``wildpose_v0.pth`` or one
-    written by :func:`wildpose.nets.save_checkpoint`) and ``backbone``
-    (``MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth``). Loads are strict unless
-    ``allow_partial``; ``allow_pickle`` permits full unpickling of files that are not plain
-    weights (only for trusted files; see :mod:`wildpose.nets.checkpoint`)."""
-    bb = load_mast3r_backbone(backbone, allow_partial=allow_partial, allow_pickle=allow_pickle)
-    net = load_wildpose_net(weights, allow_partial=allow_partial, allow_pickle=allow_pickle)
-    return learned_frontend(bb, net, device, config)
+    written by :func:`wildpose.nets.save_checkpoint`) and the MASt3R backbone: ``backbone``
+    (``MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth``) when given, which then
+    replaces any ``feature_extractor.*`` backbone in ``weights`` (a notice says so), else
+    the one in ``weights``. Loads are strict unless ``allow_partial``; ``allow_pickle``
+    permits full unpickling of files that are not plain weights (only for trusted files; see
+    :mod:`wildpose.nets.checkpoint`).
+
+    Raises:
+        MissingInputError: no ``backbone`` and ``weights`` holds none.
+    """
+    ck = load_wildpose_checkpoint(weights, allow_partial=allow_partial, allow_pickle=allow_pickle,
+                                  backbone=backbone is None)
+    if backbone is not None:
+        if ck.has_backbone:
+            note_backbone_choice(backbone, weights)
+        bb = load_mast3r_backbone(backbone, allow_partial=allow_partial, allow_pickle=allow_pickle)
+    elif ck.backbone is None:
+        raise MissingInputError(f"{weights} holds no MASt3R backbone (feature_extractor.*): "
+                                f"give the MASt3R checkpoint as well (--backbone)")
+    else:
+        bb = ck.backbone
+    return learned_frontend(bb, ck.net, device, config)
 
 
 def moge_missing(checkpoint: str | Path | None) -> list[str]:

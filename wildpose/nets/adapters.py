@@ -1,13 +1,14 @@
 """Adapters from MASt3R encoder tokens (1/16 resolution) to the 1/8-resolution feature maps
-of the update operator (paper supplement, "Architecture of the flow feature and context
-encoders"):
+of the update operator, laid out and computed as in the public WildPose release:
 
-    1x1 conv (enc_dim -> mid) -> norm -> ReLU -> 2 residual blocks -> transposed conv
-    (kernel 4, stride 2: 1/16 -> 1/8) -> ReLU -> 1x1 conv (mid -> out)
+    conv1 (1x1, enc_dim -> mid) -> norm1 -> ReLU -> layer1 (2 residual blocks) ->
+    up (transposed conv, kernel 4, stride 2: 1/16 -> 1/8) -> normout -> ReLU ->
+    conv2 (1x1, mid -> out)
 
-The flow-feature adapter uses instance norm and 128 output channels (correlation features);
-the context adapter uses no norm and 256 outputs, split by the operator into the GRU's
-initial hidden state (tanh) and its per-frame input (ReLU), as in DROID-SLAM.
+The flow-feature adapter (``fnet``) uses instance norm (no affine parameters) in every
+norm slot and 128 outputs (correlation features); the context adapter (``cnet``) uses no
+norm and 256 outputs, split by the operator into the GRU's initial hidden state (tanh) and
+its per-frame input (ReLU), as in DROID-SLAM.
 """
 
 from __future__ import annotations
@@ -57,14 +58,15 @@ class FeatureAdapter(nn.Module):
     def __init__(self, in_dim: int = 1024, mid_dim: int = 256, out_dim: int = 128,
                  norm: str = "instance"):
         super().__init__()
-        self.proj = nn.Conv2d(in_dim, mid_dim, 1)
-        self.norm = _norm(norm, mid_dim)
-        self.res1 = ResidualBlock(mid_dim, norm)
-        self.res2 = ResidualBlock(mid_dim, norm)
+        self.conv1 = nn.Conv2d(in_dim, mid_dim, 1)
+        self.norm1 = _norm(norm, mid_dim)
+        self.layer1 = nn.Sequential(ResidualBlock(mid_dim, norm), ResidualBlock(mid_dim, norm))
         self.up = nn.ConvTranspose2d(mid_dim, mid_dim, 4, stride=2, padding=1)
-        self.out = nn.Conv2d(mid_dim, out_dim, 1)
+        self.normout = _norm(norm, mid_dim)
+        self.conv2 = nn.Conv2d(mid_dim, out_dim, 1)
 
     def forward(self, tokens: Tensor) -> Tensor:
-        x = F.relu(self.norm(self.proj(tokens)))
-        x = self.res2(self.res1(x))
-        return self.out(F.relu(self.up(x)))
+        x = F.relu(self.norm1(self.conv1(tokens)))
+        x = self.layer1(x)
+        x = F.relu(self.normout(self.up(x)))
+        return self.conv2(x)

@@ -5,22 +5,22 @@ Two published files are supported:
 - ``MASt3R_ViTLarge_BaseDecoder_512_catmlpdpt_metric.pth`` (``{'model': state_dict,
   'args': Namespace}``): its encoder / decoder keys load strictly into
   :class:`~wildpose.nets.mast3r.MASt3RBackbone`; MASt3R's prediction heads are dropped by
-  :data:`MAST3R_KEY_MAP`. The expected names and shapes are kept as data in
-  ``keys/mast3r_vitl_base_decoder.json`` (from the published layout).
-- ``wildpose_v0.pth``: loads into :class:`~wildpose.nets.model.WildPoseNet`. **Its key
-  names are our reconstruction** (paper + DROID-SLAM's naming; ``keys/wildpose_v0.json``),
-  not read from the published file. If they differ, loading fails with the missing,
-  unexpected and misshaped keys listed by name; the fix is one entry per renamed prefix
-  in :data:`WILDPOSE_V0_KEY_MAP`.
+  :data:`MAST3R_KEY_MAP` (and counted in the report). The expected names and shapes are kept
+  as data in ``keys/mast3r_vitl_base_decoder.json``.
+- ``wildpose_v0.pth``, the public release's state dict: ``fnet.*``, ``cnet.*``, ``update.*``
+  and ``motion_mask_detector.dpt.*`` (names and shapes kept in ``keys/wildpose_v0.json``)
+  load strictly into :class:`~wildpose.nets.model.WildPoseNet`; ``feature_extractor.*``
+  tensors, when present, are the whole MASt3R model and load as the backbone, so that one
+  file serves.
 
-A load that is not exact is refused unless ``allow_partial=True``, which loads the keys
-that match and returns (and logs) the report. Files we write carry the configuration under
-``'wildpose_config'`` so that non-default sizes (e.g. the tiny test configuration) load
-without further arguments.
-
-After a deliberate layout change, regenerate the kept list with
-``write_key_list(WildPoseNet() built under torch.device("meta"), KEYS_DIR / "wildpose_v0.json",
-note)``; the tests compare the modules with both lists.
+A file may be a bare state dict or wrap it as ``model_state_dict``, ``model`` or
+``state_dict``; ``module.`` (from DataParallel) is removed wherever it occurs in a key. Any
+other unexpected, missing or misshaped key is reported by name, and a load that is not exact
+is refused unless ``allow_partial=True``. Files we write use the release's layout
+(``{'model_state_dict': ...}``, which the release's loader reads) and carry the
+configuration under ``'wildpose_config'`` so that non-default sizes load without further
+arguments. Files in this project's earlier key layout are converted on reading, with a
+one-line notice (:data:`PRE_RELEASE_KEY_MAP`).
 """
 
 from __future__ import annotations
@@ -39,10 +39,11 @@ from ..io.atomic import atomic_open, atomic_write_text
 from .mast3r import MASt3RBackbone, MASt3RConfig
 from .model import WildPoseConfig, WildPoseNet
 
-__all__ = ["MAST3R_KEY_MAP", "WILDPOSE_V0_KEY_MAP", "CheckpointMismatchError", "LoadReport",
-           "KeyMap", "expected_keys", "read_checkpoint", "remap_keys", "check_state_dict",
-           "load_weights", "save_checkpoint", "load_mast3r_backbone", "load_wildpose_net",
-           "write_key_list"]
+__all__ = ["MAST3R_KEY_MAP", "PRE_RELEASE_KEY_MAP", "BACKBONE_PREFIX", "STATE_DICT_WRAPPERS",
+           "CheckpointMismatchError", "LoadReport", "KeyMap", "WildPoseCheckpoint",
+           "expected_keys", "read_checkpoint", "remap_keys", "check_state_dict", "load_weights",
+           "save_checkpoint", "load_mast3r_backbone", "load_wildpose_checkpoint",
+           "load_wildpose_net", "convert_pre_release", "note_backbone_choice", "write_key_list"]
 
 log = logging.getLogger(__name__)
 
@@ -52,17 +53,26 @@ KeyMap = list[tuple[str, str | None]]
 """Ordered (source prefix, target prefix or None) rules; the first rule whose prefix starts
 a key rewrites it (None drops the key). Keys no rule matches are kept as they are."""
 
+STATE_DICT_WRAPPERS = ("model_state_dict", "model", "state_dict")
+"""Entries a checkpoint may hold its state dict under (the release writes the first,
+MASt3R the second)."""
+
+BACKBONE_PREFIX = "feature_extractor."
+"""Prefix of the MASt3R tensors in the release's full state dict."""
+
 MAST3R_KEY_MAP: KeyMap = [
-    ("module.", ""),
     ("downstream_head1.", None),
     ("downstream_head2.", None),
 ]
 
-WILDPOSE_V0_KEY_MAP: KeyMap = [
-    # Our reconstruction of wildpose_v0's layout is the identity. Should the published file
-    # name things differently, add (their prefix, our prefix) rules here, e.g.
-    # ("fnet_adapter.", "flow_adapter."), or (prefix, None) to drop keys we do not use.
-    ("module.", ""),
+PRE_RELEASE_KEY_MAP: KeyMap = [
+    # This project's layout before the release's names were known -> the release's. Its mask
+    # head had another structure (all levels fused to 1/4, stride-2 head): no counterpart.
+    *[(f"{old}.{a}.", f"{new}.{b}.") for old, new in (("flow_adapter", "fnet"),
+                                                      ("context_adapter", "cnet"))
+      for a, b in (("proj", "conv1"), ("res1", "layer1.0"), ("res2", "layer1.1"),
+                   ("up", "up"), ("out", "conv2"))],
+    ("mask_head.", None),
 ]
 
 
@@ -77,17 +87,20 @@ class LoadReport:
     missing: keys the module has and the checkpoint lacks.
     unexpected: keys the checkpoint has and the module lacks.
     mismatched: (key, module shape, checkpoint shape) for keys in both with other shapes.
+    conflicting: groups of keys that name one shared parameter of the module (e.g. the mask
+        head's ``scratch.layer1_rn`` and ``scratch.layer_rn.0``) but differ in the checkpoint.
     dropped: keys removed by the key map (e.g. MASt3R's prediction heads).
     """
 
     missing: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
     mismatched: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
+    conflicting: list[list[str]] = field(default_factory=list)
     dropped: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        return not (self.missing or self.unexpected or self.mismatched)
+        return not (self.missing or self.unexpected or self.mismatched or self.conflicting)
 
     def __str__(self) -> str:
         lines = []
@@ -98,6 +111,9 @@ class LoadReport:
         if self.mismatched:
             lines.append(f"{len(self.mismatched)} with other shapes: " + ", ".join(
                 f"{k} (module {list(a)}, checkpoint {list(b)})" for k, a, b in self.mismatched))
+        if self.conflicting:
+            lines.append("one parameter, different values: " + "; ".join(
+                " / ".join(g) for g in self.conflicting))
         if self.dropped:
             lines.append(f"{len(self.dropped)} dropped by the key map")
         return "; ".join(lines) if lines else "all keys match"
@@ -120,11 +136,11 @@ def write_key_list(module: nn.Module, path: str | Path, note: str) -> None:
 def read_checkpoint(path: str | Path, allow_pickle: bool = False) -> tuple[dict[str, Tensor], dict]:
     """Load a checkpoint file on the CPU.
 
-    Accepts a raw state dict or a dict holding it under ``'model'`` or ``'state_dict'``
+    Accepts a bare state dict or a dict holding it under one of :data:`STATE_DICT_WRAPPERS`
     (the rest, e.g. MASt3R's ``'args'`` or our ``'wildpose_config'``, is returned as
-    metadata). Files are read with ``weights_only=True`` (argparse.Namespace allowed);
-    ``allow_pickle=True`` falls back to full unpickling, which runs code from the file:
-    only for files you trust.
+    metadata); ``module.`` is removed wherever it occurs in a key. Files are read with
+    ``weights_only=True`` (argparse.Namespace allowed); ``allow_pickle=True`` falls back to
+    full unpickling, which runs code from the file: only for files you trust.
 
     Returns:
         (state dict, metadata dict).
@@ -143,15 +159,22 @@ def read_checkpoint(path: str | Path, allow_pickle: bool = False) -> tuple[dict[
     if not isinstance(obj, dict):
         raise InputError(f"checkpoint {path} holds a {type(obj).__name__}, not a dict")
     meta: dict = {}
-    for key in ("model", "state_dict"):
+    for key in STATE_DICT_WRAPPERS:
         if isinstance(obj.get(key), dict):
             meta = {k: v for k, v in obj.items() if k != key}
             obj = obj[key]
             break
     bad = [k for k, v in obj.items() if not isinstance(v, Tensor)]
     if bad:
-        raise InputError(f"checkpoint {path}: entries {bad[:5]} are not tensors")
-    return obj, meta
+        raise InputError(f"checkpoint {path}: entries {bad[:5]} are not tensors (a state dict "
+                         f"is expected, bare or under one of {list(STATE_DICT_WRAPPERS)})")
+    out: dict[str, Tensor] = {}
+    for key, value in obj.items():
+        new = key.replace("module.", "")
+        if new in out:
+            raise InputError(f"checkpoint {path}: two entries are {new!r} without 'module.'")
+        out[new] = value
+    return out, meta
 
 
 def remap_keys(state_dict: dict[str, Tensor], key_map: KeyMap
@@ -173,18 +196,33 @@ def remap_keys(state_dict: dict[str, Tensor], key_map: KeyMap
     return out, dropped
 
 
+def _shared_names(module: nn.Module) -> list[list[str]]:
+    """Groups of state-dict names that are one tensor of the module."""
+    groups: dict[int, list[str]] = {}
+    for name, t in module.state_dict(keep_vars=True).items():
+        groups.setdefault(id(t), []).append(name)
+    return [g for g in groups.values() if len(g) > 1]
+
+
 def check_state_dict(expected: nn.Module | dict[str, tuple[int, ...]],
                      state_dict: dict[str, Tensor | tuple[int, ...]]) -> LoadReport:
     """Compare names and shapes of a state dict (tensors or shapes) with a module's (or a
-    key list's)."""
+    key list's); for a module, names of one shared parameter must also hold equal values."""
+    conflicting = []
     if isinstance(expected, nn.Module):
+        for group in _shared_names(expected):
+            ts = [state_dict.get(k) for k in group]
+            if all(isinstance(t, Tensor) and not t.is_meta and t.shape == ts[0].shape
+                   for t in ts) and not all(torch.equal(t, ts[0]) for t in ts[1:]):
+                conflicting.append(group)
         expected = {k: tuple(v.shape) for k, v in expected.state_dict().items()}
     got = {k: tuple(v.shape) if isinstance(v, Tensor) else tuple(v) for k, v in state_dict.items()}
     return LoadReport(
         missing=sorted(set(expected) - set(got)),
         unexpected=sorted(set(got) - set(expected)),
         mismatched=sorted((k, expected[k], got[k]) for k in set(expected) & set(got)
-                          if expected[k] != got[k]))
+                          if expected[k] != got[k]),
+        conflicting=conflicting)
 
 
 def load_weights(module: nn.Module, state_dict: dict[str, Tensor], key_map: KeyMap | None = None,
@@ -192,8 +230,8 @@ def load_weights(module: nn.Module, state_dict: dict[str, Tensor], key_map: KeyM
     """Load a state dict into a module after remapping, strictly unless asked otherwise.
 
     Raises:
-        CheckpointMismatchError: keys or shapes differ and ``allow_partial`` is False; the
-            message names every missing, unexpected and misshaped key.
+        CheckpointMismatchError: keys, shapes or shared values differ and ``allow_partial``
+            is False; the message names every such key.
     """
     sd, dropped = remap_keys(state_dict, key_map or [])
     report = check_state_dict(module, sd)
@@ -211,22 +249,29 @@ def load_weights(module: nn.Module, state_dict: dict[str, Tensor], key_map: KeyM
 
 
 def save_checkpoint(module: MASt3RBackbone | WildPoseNet, path: str | Path,
-                    overwrite: bool = False) -> None:
-    """Write ``{'model': state_dict, 'wildpose_config': config}`` atomically.
+                    overwrite: bool = False, backbone: MASt3RBackbone | None = None) -> None:
+    """Write a checkpoint atomically, with its configuration under ``'wildpose_config'``.
 
-    For a :class:`WildPoseNet` the full :class:`WildPoseConfig` is stored; for a backbone
-    its :class:`MASt3RConfig`, under ``'backbone'``.
+    A :class:`WildPoseNet` is written in the release's layout, ``{'model_state_dict':
+    state_dict, ...}``, with the ``backbone``'s tensors (if given) as ``feature_extractor.*``
+    so that one file serves; a backbone alone as ``{'model': state_dict, ...}`` (MASt3R's).
     """
     path = Path(path)
     if path.exists() and not overwrite:
         raise OutputExistsError(f"{path} exists; pass overwrite=True to replace it")
     if isinstance(module, WildPoseNet):
-        config = module.config.to_dict()
-    elif isinstance(module, MASt3RBackbone):
-        config = {"backbone": asdict(module.config)}
+        sd = module.state_dict()
+        if backbone is not None:
+            if backbone.config != module.config.backbone:
+                raise InputError(f"save_checkpoint: the networks were built for backbone "
+                                 f"{module.config.backbone}, the backbone is {backbone.config}")
+            sd.update({BACKBONE_PREFIX + k: v for k, v in backbone.state_dict().items()})
+        obj = {"model_state_dict": sd, "wildpose_config": module.config.to_dict()}
+    elif isinstance(module, MASt3RBackbone) and backbone is None:
+        obj = {"model": module.state_dict(), "wildpose_config": {"backbone": asdict(module.config)}}
     else:
-        raise InputError(f"save_checkpoint: cannot save a {type(module).__name__}")
-    obj = {"model": module.state_dict(), "wildpose_config": config}
+        raise InputError(f"save_checkpoint: cannot save a {type(module).__name__}"
+                         + (" with a backbone" if backbone is not None else ""))
     with atomic_open(path) as f:
         torch.save(obj, f)
 
@@ -242,15 +287,78 @@ def load_mast3r_backbone(path: str | Path, allow_partial: bool = False,
     return backbone.eval().requires_grad_(False)
 
 
-def load_wildpose_net(path: str | Path, key_map: KeyMap | None = None,
-                      allow_partial: bool = False, allow_pickle: bool = False) -> WildPoseNet:
-    """The adapters, update operator and mask head of a checkpoint, on the CPU, eval mode.
+def convert_pre_release(state_dict: dict[str, Tensor], net: WildPoseNet
+                        ) -> tuple[dict[str, Tensor], list[str]]:
+    """A state dict in this project's earlier layout in the release's: adapters and update
+    operator renamed by :data:`PRE_RELEASE_KEY_MAP`; the old mask head (another structure)
+    is dropped and ``net``'s current mask-head tensors take its place.
 
-    ``key_map`` defaults to :data:`WILDPOSE_V0_KEY_MAP`.
+    Returns:
+        (converted state dict, dropped old mask-head keys).
     """
+    sd, dropped = remap_keys(state_dict, PRE_RELEASE_KEY_MAP)
+    for k, v in net.state_dict().items():
+        if k.startswith("motion_mask_detector."):
+            sd.setdefault(k, v)
+    return sd, dropped
+
+
+def _is_pre_release(state_dict: dict[str, Tensor]) -> bool:
+    return any(k.startswith(("flow_adapter.", "context_adapter.", "mask_head."))
+               for k in state_dict)
+
+
+@dataclass
+class WildPoseCheckpoint:
+    """What :func:`load_wildpose_checkpoint` read."""
+
+    net: WildPoseNet
+    backbone: MASt3RBackbone | None
+    """The file's ``feature_extractor.*`` MASt3R (None if it has none or it was not asked for)."""
+    has_backbone: bool
+    """Whether the file holds ``feature_extractor.*`` tensors."""
+    report: LoadReport
+
+
+def load_wildpose_checkpoint(path: str | Path, allow_partial: bool = False,
+                             allow_pickle: bool = False, backbone: bool = True
+                             ) -> WildPoseCheckpoint:
+    """The networks of a WildPose checkpoint (release layout, or this project's earlier one,
+    converted with a one-line notice), on the CPU, eval mode; with ``backbone``, also its
+    ``feature_extractor.*`` MASt3R, frozen (MASt3R's prediction heads are dropped, counted
+    in the report)."""
     sd, meta = read_checkpoint(path, allow_pickle)
     cfg = meta.get("wildpose_config")
     net = WildPoseNet(WildPoseConfig.from_dict(cfg) if cfg else WildPoseConfig())
-    load_weights(net, sd, WILDPOSE_V0_KEY_MAP if key_map is None else key_map, allow_partial,
-                 what=f"WildPose checkpoint {path}")
-    return net.eval()
+    bb_sd = {k[len(BACKBONE_PREFIX):]: v for k, v in sd.items() if k.startswith(BACKBONE_PREFIX)}
+    sd = {k: v for k, v in sd.items() if not k.startswith(BACKBONE_PREFIX)}
+    old_mask: list[str] = []
+    if _is_pre_release(sd):
+        sd, old_mask = convert_pre_release(sd, net)
+        log.warning("%s: this project's pre-release key layout, converted: its adapters and "
+                    "update operator now compute as the release's (flow adapter output norm, "
+                    "correlation / 16) and its mask head (%d tensors, another structure) is "
+                    "not carried over but starts from initial weights; retrain before use",
+                    path, len(old_mask))
+    report = load_weights(net, sd, None, allow_partial, what=f"WildPose checkpoint {path}")
+    report.dropped = old_mask
+    bb = None
+    if bb_sd and backbone:
+        bb = MASt3RBackbone(net.config.backbone)
+        load_weights(bb, bb_sd, MAST3R_KEY_MAP, allow_partial,
+                     what=f"the MASt3R backbone ({BACKBONE_PREFIX}*) of {path}")
+        bb = bb.eval().requires_grad_(False)
+    return WildPoseCheckpoint(net.eval(), bb, bool(bb_sd), report)
+
+
+def load_wildpose_net(path: str | Path, allow_partial: bool = False,
+                      allow_pickle: bool = False) -> WildPoseNet:
+    """The adapters, update operator and mask head of a checkpoint, on the CPU, eval mode
+    (any backbone in the file is not loaded; see :func:`load_wildpose_checkpoint`)."""
+    return load_wildpose_checkpoint(path, allow_partial, allow_pickle, backbone=False).net
+
+
+def note_backbone_choice(backbone: str | Path, weights: str | Path) -> None:
+    """Say that the separately given MASt3R checkpoint is used, not the one inside ``weights``."""
+    log.warning("using the MASt3R backbone %s; the one inside %s (%s*) is not used",
+                backbone, weights, BACKBONE_PREFIX)

@@ -4,12 +4,13 @@ the current coordinates.
 
 For edge e with feature maps f1, f2 [C, h, w] (1/8 resolution), level l holds
 
-    corr_l(p, q) = avgpool_{2^l}( <f1(p), f2(.)> / sqrt(C) )(q),   q on an (h / 2^l, w / 2^l) grid,
+    corr_l(p, q) = avgpool_{2^l}( <f1(p) / 4, f2(.) / 4> )(q),   q on an (h / 2^l, w / 2^l) grid,
 
 and the lookup at coordinates x (pixels of frame j at 1/8 resolution) bilinearly samples
 ``corr_l(p, x / 2^l + (a - r, b - r))`` for a, b in 0..2r, with zeros outside the map. The
 window is flattened as ``a * (2r + 1) + b`` where a steps in x and b in y (DROID's / RAFT's
-order). Output: [E, levels * (2r + 1)^2, h, w], level-major.
+order). Output: [E, levels * (2r + 1)^2, h, w], level-major. The division of each feature
+map by 4 (:data:`FEATURE_SCALE`, whatever the channel count) is the public release's.
 
 Two equivalent evaluations (pooling and bilinear sampling are linear in f2, so the lookup
 equals the dot product of f1(p) with the pooled, sampled f2):
@@ -23,16 +24,18 @@ equals the dot product of f1(p) with the pooled, sampled f2):
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from ..errors import InputError
 
-__all__ = ["build_corr_pyramid", "lookup_corr_pyramid", "pool_features",
+__all__ = ["FEATURE_SCALE", "build_corr_pyramid", "lookup_corr_pyramid", "pool_features",
            "lookup_corr_features", "window_offsets"]
+
+FEATURE_SCALE = 0.25
+"""Factor on each feature map before the dot product (the release divides both by 4, so the
+product is divided by 16); a power of two, so scaling the product instead is exact."""
 
 
 def _check_fmaps(f1: Tensor, f2: Tensor) -> None:
@@ -44,8 +47,8 @@ def _check_fmaps(f1: Tensor, f2: Tensor) -> None:
 def build_corr_pyramid(fmap1: Tensor, fmap2: Tensor, levels: int = 4) -> list[Tensor]:
     """Correlation volumes [E, h * w, h / 2^l, w / 2^l] for l = 0..levels-1 (floor sizes)."""
     _check_fmaps(fmap1, fmap2)
-    e, c, h, w = fmap1.shape
-    corr = torch.einsum("ecp,ecq->epq", fmap1.flatten(2), fmap2.flatten(2)) / math.sqrt(c)
+    e, _, h, w = fmap1.shape
+    corr = torch.einsum("ecp,ecq->epq", fmap1.flatten(2), fmap2.flatten(2)) * FEATURE_SCALE ** 2
     corr = corr.reshape(e * h * w, 1, h, w)
     pyramid = [corr]
     for _ in range(levels - 1):
@@ -138,7 +141,7 @@ def lookup_corr_features(fmap1: Tensor, pooled2: list[Tensor], coords: Tensor,
         [E, levels * (2r + 1)^2, h, w] float32.
     """
     _check_fmaps(fmap1, pooled2[0])
-    e, c, h, w = fmap1.shape
+    e, _, h, w = fmap1.shape
     _check_coords(coords, e, h, w)
     f1 = fmap1.flatten(2).float()  # [E, C, hw]
     out = []
@@ -149,5 +152,5 @@ def lookup_corr_features(fmap1: Tensor, pooled2: list[Tensor], coords: Tensor,
             smp = F.grid_sample(f2.float(), grid[:, s:s + chunk], mode="bilinear",
                                 padding_mode="zeros", align_corners=False)  # [E, C, n, K]
             parts.append(torch.einsum("ecnk,ecn->enk", smp, f1[:, :, s:s + chunk]))
-        out.append(torch.cat(parts, dim=1) / math.sqrt(c))  # [E, hw, K]
+        out.append(torch.cat(parts, dim=1) * FEATURE_SCALE ** 2)  # [E, hw, K]
     return torch.cat(out, dim=-1).reshape(e, h, w, -1).permute(0, 3, 1, 2)

@@ -1,14 +1,12 @@
-"""The trainable WildPose networks in one module, laid out as ``wildpose_v0.pth``.
+"""The trainable WildPose networks in one module, with the parameter names of the public
+release (its state dict outside ``feature_extractor``, kept as data in
+``keys/wildpose_v0.json``).
 
-Top-level names: ``flow_adapter`` and ``context_adapter`` (:mod:`.adapters`), ``update``
-(DROID-SLAM's ``UpdateModule`` names, :mod:`.update`) and ``mask_head``
-(:mod:`.mask_head`). The frozen MASt3R backbone is a separate module and checkpoint
-(:mod:`.mast3r`).
-
-The key names of the published ``wildpose_v0.pth`` were not available when this was
-written: this layout is our reconstruction from the paper and DROID-SLAM's public naming.
-Loading compares every key and shape and reports mismatches by name; a different naming
-is fixed by one table, :data:`wildpose.nets.checkpoint.WILDPOSE_V0_KEY_MAP`.
+Top-level names: ``fnet`` (flow adapter) and ``cnet`` (context adapter, :mod:`.adapters`),
+``update`` (DROID-SLAM's ``UpdateModule``, :mod:`.update`) and
+``motion_mask_detector.dpt`` (:mod:`.mask_head`). The frozen MASt3R backbone is a separate
+module (:mod:`.mast3r`); the release stores it in the same file as ``feature_extractor``
+(see :mod:`.checkpoint`).
 """
 
 from __future__ import annotations
@@ -18,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 from torch import nn
 
 from .adapters import FeatureAdapter
-from .mask_head import MaskHeadConfig, MotionMaskHead
+from .mask_head import MaskHeadConfig, MotionMaskDetector
 from .mast3r import MASt3RConfig
 from .update import UpdateConfig, UpdateModule
 
@@ -64,9 +62,10 @@ class WildPoseNet(nn.Module):
         super().__init__()
         cfg = self.config = config or WildPoseConfig()
         enc = cfg.backbone.enc_dim
-        self.flow_adapter = FeatureAdapter(enc, cfg.adapter_dim, cfg.fmap_dim, norm="instance")
-        self.context_adapter = FeatureAdapter(
+        self.fnet = FeatureAdapter(enc, cfg.adapter_dim, cfg.fmap_dim, norm="instance")
+        self.cnet = FeatureAdapter(
             enc, cfg.adapter_dim, cfg.update.hidden_dim + cfg.update.context_dim, norm="none")
         self.update = UpdateModule(cfg.update)
         dims = [enc] + [cfg.backbone.dec_dim] * cfg.backbone.dec_depth
-        self.mask_head = MotionMaskHead(tuple(dims[lv] for lv in cfg.mask.levels), cfg.mask)
+        self.motion_mask_detector = MotionMaskDetector(tuple(dims[lv] for lv in cfg.mask.levels),
+                                                       cfg.mask)

@@ -11,7 +11,8 @@ motion-mask detector (supplement, "Additional Training Details"; anchors.md).
 Every stage: 15 unrolled iterations weighted gamma^(15 - k), gamma 0.9; gradient norm
 clipped at 2.5; DROID-SLAM's one-cycle schedule shape (1 % linear warm-up, then linear decay).
 A run folder holds ``state.pt`` (weights, optimiser, schedule and step, for ``resume``),
-``wildpose.pth`` (the networks in the layout ``--frontend learned --weights`` loads) and
+``wildpose.pth`` (the networks in the public release's layout, ``{'model_state_dict': ...}``,
+which ``--frontend learned --weights`` and the release's own loader read) and
 ``log.jsonl`` (one line of losses and metrics per step). Each clip is seeded by (seed, step,
 clip), so a resumed run continues exactly as an uninterrupted one, with or without clip
 workers.
@@ -60,11 +61,11 @@ class Stage:
     """Flow and residual losses on (stages 1-2) or off (stage 3)."""
 
 
-OPERATOR = ("flow_adapter", "context_adapter", "update")
+OPERATOR = ("fnet", "cnet", "update")
 STAGES = {
     "static": Stage(OPERATOR, "none", 1.5e-3, 3, (0, 0), True),
     "dynamic": Stage(OPERATOR, "annotated", 1e-4, 3, (0, 4), True),
-    "mask": Stage(("mask_head",), "predicted", 5e-3, 8, (1, 4), False),
+    "mask": Stage(("motion_mask_detector",), "predicted", 5e-3, 8, (1, 4), False),
 }
 
 
@@ -218,8 +219,9 @@ def train(net: WildPoseNet, backbone: MASt3RBackbone, source, out: str | Path,
     lr = cfg.lr or stage.lr
     batch = cfg.batch or stage.batch
     params = _set_trainable(net, stage.trains)
-    operator, masker = learned_frontend(backbone, net, device,
-                                        LearnedFrontendConfig(checkpoint=cfg.checkpoint))
+    # bfloat16 autocast on CUDA: float16 would need loss scaling to keep small gradients.
+    operator, masker = learned_frontend(backbone, net, device, LearnedFrontendConfig(
+        checkpoint=cfg.checkpoint, precision="bfloat16"))
     out.mkdir(parents=True, exist_ok=True)
     net.train()
     optimizer = torch.optim.Adam(params, lr=lr)
@@ -230,6 +232,9 @@ def train(net: WildPoseNet, backbone: MASt3RBackbone, source, out: str | Path,
         if saved["stage"] != cfg.stage or saved["steps"] != cfg.steps:
             raise InputError(f"{state_path} is a {saved['stage']!r} run of {saved['steps']} steps; "
                              f"resume it with the same stage and steps")
+        if any(k.startswith(("flow_adapter.", "mask_head.")) for k in saved["net"]):
+            raise InputError(f"{state_path} holds the networks in this project's pre-release key "
+                             f"layout; start a new run from its wildpose.pth (--init)")
         net.load_state_dict(saved["net"])
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
