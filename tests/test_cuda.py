@@ -61,7 +61,7 @@ def test_training_on_cuda_matches_cpu_and_runs(tmp_path):
     bb, net = MASt3RBackbone(wcfg.backbone), WildPoseNet(wcfg)
     losses = {}
     for dev in ("cpu", "cuda"):
-        op, mk = learned_frontend(bb, net, dev, LearnedFrontendConfig(amp=False, checkpoint=True))
+        op, mk = learned_frontend(bb, net, dev, LearnedFrontendConfig(precision="float32", checkpoint=True))
         loss, _ = clip_loss(op, mk, clip.to(dev), cfg)
         losses[dev] = float(loss)
     assert losses["cuda"] == pytest.approx(losses["cpu"], rel=1e-3)

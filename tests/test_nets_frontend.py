@@ -143,19 +143,21 @@ def test_gradients_reach_operator_and_detector_through_ba():
     loss.backward()
 
     def exempt(name):
-        # The upsampling logits do not feed BA; an instance norm cancels the biases of the
-        # convolutions before it (their gradient is zero up to rounding).
+        # The upsampling logits do not feed BA; refinenet4's first residual unit is unused
+        # (as in the release); an instance norm cancels the biases of the convolutions
+        # before it (their gradient is zero up to rounding).
         parts = name.split(".")
-        return name.startswith("update.agg.upmask.") or (
-            parts[0] == "flow_adapter" and parts[1] in ("proj", "res1", "res2")
-            and parts[-1] == "bias")
+        return name.startswith(("update.agg.upmask.",
+                                "motion_mask_detector.dpt.scratch.refinenet4.resConfUnit1.")) or (
+            parts[0] == "fnet" and parts[1] in ("conv1", "layer1", "up") and parts[-1] == "bias")
 
     no_grad = [n for n, p in net.named_parameters() if not exempt(n) and (
         p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().max() == 0)]
     assert not no_grad, no_grad
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
-    for prefix in ("flow_adapter.", "context_adapter.", "update.gru.", "update.delta.",
-                   "update.weight.", "update.agg.eta.", "mask_head.reassemble.", "mask_head.head."):
+    for prefix in ("fnet.", "cnet.", "update.gru.", "update.delta.", "update.weight.",
+                   "update.agg.eta.", "motion_mask_detector.dpt.act_postprocess.",
+                   "motion_mask_detector.dpt.downsample_l0.", "motion_mask_detector.dpt.head."):
         assert any(n.startswith(prefix) for n, _ in net.named_parameters())
         assert not any(n.startswith(prefix) for n in no_grad)
     assert all(p.grad is None for p in bb.parameters())  # frozen backbone
@@ -173,15 +175,18 @@ def test_feature_correlation_mode_matches_volume_mode():
     torch.testing.assert_close(outs[0][2].target, outs[1][2].target, atol=1e-4, rtol=1e-4)
 
 
-def test_mixed_precision_path_keeps_float32_outputs():
-    # The CUDA autocast path, exercised with CPU bfloat16 autocast (same code, other device).
+def test_mixed_precision_path_keeps_float32_outputs(monkeypatch):
+    # The CUDA bfloat16 policy, exercised with CPU autocast (same code, other device).
+    from wildpose.frontend import learned
+
     frames, _, k8 = _sequence()
+    real = learned.autocast_dtype
     outs = []
     for amp in (False, True):
-        bb, net, cfg = _tiny(seed=5)
-        op, mk = learned_frontend(bb, net, "cpu", cfg)
         if amp:
-            op.features.autocast = lambda: torch.autocast("cpu", dtype=torch.bfloat16)
+            monkeypatch.setattr(learned, "autocast_dtype", lambda p, d, part: real(p, "cuda", part))
+        bb, net, cfg = _tiny(seed=5, precision="bfloat16")
+        op, mk = learned_frontend(bb, net, "cpu", cfg)
         with torch.no_grad():
             outs.append(_run(op, mk, frames, k8, iters=2))
     (_, _, upd32, m32), (poses16, _, upd16, m16) = outs

@@ -255,13 +255,13 @@ def test_wp_pose_runs_the_learned_frontend_from_one_release_layout_file(tmp_path
 
     bb, net = _tiny_net(6)
     path = _single_file(tmp_path, bb, net)
-    seq = generate(SceneConfig(height=120, width=160, frames=16, motion="lateral", dynamic=1, seed=2))
+    seq = generate(SceneConfig(height=120, width=160, frames=10, motion="lateral", dynamic=1, seed=2))
     write_tum(seq, tmp_path / "scene", video=False)
     out = tmp_path / "out"
     assert wp_pose([str(tmp_path / "scene"), "--intrinsics", *map(str, seq.intrinsics), "--out", str(out),
                     "--frontend", "learned", "--weights", str(path), "--quiet"]) == 0
     poses = np.load(out / "poses.npz")
-    assert poses["c2w"].shape == (16, 4, 4) and np.isfinite(poses["c2w"]).all()
+    assert poses["c2w"].shape == (10, 4, 4) and np.isfinite(poses["c2w"]).all()
     assert np.load(out / "edges.npz")["masks"].shape[0] > 0
 
 

@@ -18,7 +18,7 @@ from wildpose.errors import InputError, MissingInputError, OutputExistsError
 from wildpose.geometry import projective_transform, se3_exp, se3_identity, se3_mul
 from wildpose.geometry.projective import pixel_grid
 from wildpose.nets import MASt3RBackbone, WildPoseConfig, WildPoseNet, save_checkpoint
-from wildpose.nets.checkpoint import load_wildpose_net
+from wildpose.nets.checkpoint import expected_keys, load_wildpose_net
 from wildpose.synth import SceneConfig, generate, write_tum
 from wildpose.train import (
     ClipConfig,
@@ -269,7 +269,7 @@ def test_mask_stage_trains_the_detector_alone_on_annotated_masks(tmp_path):
     assert metrics["mask_bce"] > 0 and "flow_px" not in metrics
     changed = {k.split(".")[0] for k, v in net.state_dict().items()
                if v.dtype.is_floating_point and not torch.equal(v, before[k])}
-    assert changed == {"mask_head"}
+    assert changed == {"motion_mask_detector"}
 
 
 def test_clip_graph_links_neighbours_both_ways():
@@ -325,6 +325,9 @@ def test_wp_train_command(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["step"] == 1 and (out / "wildpose.pth").is_file()
     load_wildpose_net(out / "wildpose.pth")  # loads strictly
+    # In the release's layout: its loader reads 'model_state_dict' and these names.
+    saved = torch.load(out / "wildpose.pth", weights_only=True)
+    assert set(saved["model_state_dict"]) == set(expected_keys("wildpose_v0"))
     assert wp_train(args) == 2
     assert "not empty" in capsys.readouterr().err
     assert wp_train(args[:-1] + ["--resume", "--quiet"]) == 0  # already at its last step
