@@ -25,6 +25,7 @@ run test_cuda python3 -m pytest -q -p no:cacheprovider tests/test_cuda.py
 run depth_cuda python3 scripts/bench_depth.py --json --no-mesh --device cuda --threads 4
 run depth_cpu python3 scripts/bench_depth.py --json --no-mesh --threads "$(nproc)"
 run learned python3 scripts/bench_learned.py --json
+run learned_bf16 python3 scripts/bench_learned.py --json --precision bfloat16
 run train python3 scripts/bench_train.py --json --steps 3
 cat "$out/machine.txt" "$out/summary.txt"
 tail -n 5 "$out/test_cuda.out"

@@ -68,3 +68,33 @@ def test_training_on_cuda_matches_cpu_and_runs(tmp_path):
     # The trainer's own path (mixed precision on CUDA) runs and writes its files.
     metrics = train(net, bb, SynthClips(cc), tmp_path / "run", cfg, device="cuda", progress=False)
     assert np.isfinite(metrics["loss"]) and (tmp_path / "run" / "wildpose.pth").is_file()
+
+
+def test_learned_frontend_release_precision_on_cuda():
+    # The release's formats on a GPU: operator in float16 autocast, masks in float32; the
+    # operator's outputs near the float32 run's, the masks equal to it up to float32 rounding.
+    from wildpose.frontend.learned import LearnedFrontendConfig, learned_frontend
+    from wildpose.nets import MASt3RBackbone, WildPoseConfig, WildPoseNet
+
+    torch.manual_seed(0)
+    wcfg = WildPoseConfig.tiny()
+    bb, net = MASt3RBackbone(wcfg.backbone), WildPoseNet(wcfg)
+    imgs = [torch.rand(3, 64, 96, device="cuda") for _ in range(2)]
+    coords = torch.rand(2, 8, 12, 2, device="cuda") * 10
+    out, seen = {}, {}
+    for precision in ("float32", "release"):
+        op, mk = learned_frontend(bb, net, "cuda", LearnedFrontendConfig(precision=precision))
+        hook = net.update.gru.convz.register_forward_hook(
+            lambda m, i, o, p=precision: seen.setdefault(p, o.dtype))
+        per = [dict(op.encode(im), **mk.encode(im)) for im in imgs]
+        fi = {k: torch.stack([per[0][k], per[1][k]]) for k in per[0]}
+        fj = {k: torch.stack([per[1][k], per[0][k]]) for k in per[0]}
+        with torch.no_grad():
+            upd, _ = op.update(fi, fj, op.init_edges(fi, fj), coords, None)
+        out[precision] = (upd, mk.init_edges(fi, fj)["mask"])
+        hook.remove()
+    assert seen == {"float32": torch.float32, "release": torch.float16}
+    (u32, m32), (u16, m16) = out["float32"], out["release"]
+    assert u16.target.dtype == torch.float32 and torch.isfinite(u16.target).all()
+    torch.testing.assert_close(u16.target, u32.target, atol=0.05, rtol=0)
+    torch.testing.assert_close(m16, m32, atol=1e-5, rtol=1e-5)
