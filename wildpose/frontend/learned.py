@@ -9,8 +9,9 @@
   are present.
 
 Both networks share one frozen backbone through :class:`MASt3RFeatures`, which encodes each
-keyframe image once (the operator's and the masker's ``encode`` of the same image tensor hit
-its cache). Working images are [3, H, W] in [0, 1] with H, W multiples of 8; the backbone
+keyframe image once per number format (the operator's and the masker's ``encode`` of the
+same image tensor hit its cache when they share a format; with the release's precision on
+CUDA they do not). Working images are [3, H, W] in [0, 1] with H, W multiples of 8; the backbone
 needs multiples of 16, so images are padded (replicated border) on the bottom / right and
 the 1/8-resolution outputs cropped back to (H / 8, W / 8). Number formats on CUDA follow
 :attr:`LearnedFrontendConfig.precision` (by default the release's: the operator's encoder
@@ -88,9 +89,8 @@ class LearnedFrontendConfig:
     corr: str = "volume"
     """"volume": DROID's precomputed correlation pyramid per edge (~50 MB per edge at
     384x512 in float32, half that (float16) when the operator runs under autocast);
-    "features": evaluated from features at
-    every lookup (no per-edge memory, several times slower lookups on a CPU; for many edges
-    on a small machine). Both give the same values."""
+    "features": evaluated from features at every lookup (no per-edge memory, several times
+    slower lookups on a CPU; for many edges on a small machine). Both give the same values."""
     edge_chunk: int = 8
     """Edges per batch of the pair decoder + mask head (bounds peak memory)."""
     motion_clamp: float = 64.0
