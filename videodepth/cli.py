@@ -84,9 +84,25 @@ def main(argv=None) -> int:
 
 
 def _run(args, command: list[str]) -> int:
+    t = time.perf_counter()
+    out, summary = run(args, command)
+    tm = summary["timings_s"]
+    every = (f" (1 in {summary['every']} of {summary['pose_frames']} tracked)"
+             if summary["every"] > 1 else "")
+    mesh = f", {summary['mesh_triangles']} mesh triangles" if args.mesh else ""
+    print(f"wp-depth: {summary['frames']} frames{every}, depth {summary['depth_size'][1]}x"
+          f"{summary['depth_size'][0]}, {summary['points']} points{mesh}; depth stage "
+          f"{tm['total']:.1f} s (CVD {tm['cvd']:.1f} s), total {time.perf_counter() - t:.1f} s "
+          f"-> {out}", file=sys.stderr)
+    return 0
+
+
+def run(args, command: list[str]) -> tuple[Path, dict]:
+    """What wp-depth does for its parsed arguments (:func:`build_parser`), without the
+    summary line: the output folder and its depth_run.json summary. wp-batch runs each video
+    through this, so that a batch's folders are the ones wp-depth writes."""
     progress = not args.quiet
     cfg = depth_config(args)
-    t = time.perf_counter()
     prior = dict(depth_prior=args.depth_prior, depth_scale=args.depth_scale)
     if args.pose_dir:
         if args.input or args.out:
@@ -109,15 +125,7 @@ def _run(args, command: list[str]) -> int:
         run_video_depth(frames, intrinsics, out, config=VideoDepthConfig(pose_cfg, cfg),
                         overwrite=args.overwrite, progress=progress, command=command, **prior)
         summary = json.loads((out / "depth_run.json").read_text())
-    tm = summary["timings_s"]
-    every = (f" (1 in {summary['every']} of {summary['pose_frames']} tracked)"
-             if summary["every"] > 1 else "")
-    mesh = f", {summary['mesh_triangles']} mesh triangles" if cfg.mesh else ""
-    print(f"wp-depth: {summary['frames']} frames{every}, depth {summary['depth_size'][1]}x"
-          f"{summary['depth_size'][0]}, {summary['points']} points{mesh}; depth stage "
-          f"{tm['total']:.1f} s (CVD {tm['cvd']:.1f} s), total {time.perf_counter() - t:.1f} s "
-          f"-> {out}", file=sys.stderr)
-    return 0
+    return out, summary
 
 
 if __name__ == "__main__":

@@ -128,19 +128,28 @@ def open_input(args):
                        max_frames=args.max_frames, fps=args.fps)
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="wp-pose", description=__doc__, formatter_class=HelpFormatter)
     add_input_arguments(ap)
     ap.add_argument("--out", required=True, help="output folder (written atomically)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def run(args, command: list[str]) -> Path:
+    """What wp-pose does for its parsed arguments (:func:`build_parser`), without the summary
+    line: the output folder. wp-batch runs each video through this."""
+    return run_pose(open_input(args), calibration(args), args.out, config=pose_config(args),
+                    overwrite=args.overwrite, depth_prior=args.depth_prior,
+                    depth_scale=args.depth_scale, progress=not args.quiet, command=command)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     tune_allocator()
 
     def body() -> int:
         t = time.perf_counter()
-        out = run_pose(open_input(args), calibration(args), args.out, config=pose_config(args),
-                       overwrite=args.overwrite, depth_prior=args.depth_prior,
-                       depth_scale=args.depth_scale, progress=not args.quiet,
-                       command=["wp-pose", *(sys.argv[1:] if argv is None else argv)])
+        out = run(args, ["wp-pose", *(sys.argv[1:] if argv is None else argv)])
         print_summary("wp-pose", out, time.perf_counter() - t)
         return 0
 
