@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap.add_argument("inputs", nargs="*", metavar="INPUT", help="videos, image folders, or folders of them")
     add("--out", 1, required=True, help="batch folder: DIR/<name>/ per video and DIR/manifest.jsonl")
-    add("--intrinsics", "+", metavar="V", help="fx fy cx cy, or a calibration file, for every input "
+    add("--intrinsics", "+", nargs="+", metavar="V", help="fx fy cx cy, or a calibration file, for every input "
         "without its own (as wp-depth --intrinsics)")
     add("--manifest", 1, metavar="FILE.jsonl", help="videos with their own intrinsics, output and options")
     add("--address", 1, help="join a running cluster: auto (the one started on this machine with "

@@ -206,8 +206,9 @@ class Ledger:
         rec = {"input": str(job_input), "output": self.key(output), "status": status,
                "error": None, "seconds": None, "frames": None, "node": None}
         rec.update({k: v for k, v in (fields or {}).items() if k in self.FIELDS[3:]})
-        self.records[rec["output"]] = rec
-        self._dirty = True
+        if self.records.get(rec["output"]) != rec:
+            self.records[rec["output"]] = rec
+            self._dirty = True
         return rec
 
     def flush(self, force: bool = False) -> None:

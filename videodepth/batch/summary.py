@@ -19,9 +19,10 @@ def table(header: list[str], rows: list[list[str]]) -> str:
 
 
 def print_summary(ledger: Ledger, jobs: list[Job], result: BatchResult | None, out: Path,
-                  file=sys.stderr) -> int:
-    """Print the batch's totals and failures; return the exit code (0 all done, 1 some
-    failed or were not run)."""
+                  file=None) -> int:
+    """Print the batch's totals and failures (on ``file``, default stderr); return the exit
+    code (0 all done, 1 some failed or were not run)."""
+    file = file or sys.stderr
     recs = [(job, ledger.get(job.output)) for job in jobs]
     status = [r["status"] for _, r in recs]
     ran = result.outcomes if result else {}
