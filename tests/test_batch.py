@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -186,8 +187,11 @@ def started_cluster(tmp_path):
     machine, the module's included)."""
     port = _free_port()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    # Its own temporary folder, so that its address file does not outlive it where other
+    # clusters of this machine look (/tmp/ray).
+    temp = tempfile.mkdtemp(prefix="rt", dir="/tmp")
     head = subprocess.Popen(["ray", "start", "--head", f"--port={port}", "--num-cpus=1", "--block",
-                             "--include-dashboard=false", "--disable-usage-stats"],
+                             f"--temp-dir={temp}", "--include-dashboard=false", "--disable-usage-stats"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         yield f"127.0.0.1:{port}", env
@@ -199,6 +203,7 @@ def started_cluster(tmp_path):
                 break
             except (ProcessLookupError, subprocess.TimeoutExpired):
                 continue
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 def test_address_joins_a_cluster_started_with_ray_start(started_cluster, videos, tmp_path):
@@ -219,3 +224,28 @@ def test_address_joins_a_cluster_started_with_ray_start(started_cluster, videos,
     run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
     assert _ledger(out)["a"]["status"] == "done" and (out / "a" / "depth_run.json").is_file()
+
+
+def test_ctrl_c_cancels_the_running_videos_and_leaves_no_partial_folder(videos, tmp_path):
+    src, K = videos
+    out = tmp_path / "batch"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    run = subprocess.Popen([sys.executable, "-m", "videodepth.batch.cli", str(src), "--out", str(out),
+                            "--intrinsics", *K, *FAST, "--no-progress"], env=env, start_new_session=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out.is_dir() and any(e.startswith(".") for e in os.listdir(out))):
+            assert run.poll() is None and time.monotonic() < deadline, "no video was seen running"
+            time.sleep(0.05)
+        os.killpg(run.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends
+        assert run.wait(120) == 130, run.stderr.read()
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+    assert not [e for e in os.listdir(out) if e.startswith(".")]  # no temporary folder is left
+    rec = _ledger(out)
+    assert sorted(rec) == ["a", "b", "broken", "c"]
+    assert {r["status"] for r in rec.values()} <= {"done", "failed", "pending"}
+    for name, r in rec.items():  # a finished video's folder is whole; no other folder exists
+        assert (out / name / "depth_run.json").is_file() == (r["status"] == "done")

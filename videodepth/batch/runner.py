@@ -57,7 +57,8 @@ def connect(address: str | None) -> Iterator[float]:
         yield 0.0
         return
     try:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+        # "local": a new cluster even where `ray start` runs one (plain ray.init() would join it).
+        ray.init(address=address or "local", include_dashboard=False, log_to_driver=False,
                  logging_level=logging.WARNING, configure_logging=False)
     except (ConnectionError, ValueError, RuntimeError) as e:
         where = "a local cluster" if address is None else f"the cluster at {address}"
