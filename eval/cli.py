@@ -40,6 +40,10 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--config", type=Path, help="YAML file passed to the pipeline as its config mapping")
         p.add_argument("--pipeline", help="'module:function' to run instead of the default hook")
         p.add_argument("--overwrite", action="store_true", help="replace an existing report folder")
+        p.add_argument("--ray", action="store_true", help="run the pipeline on the sequences in parallel, one Ray "
+                       "task each, as wp-batch does (needs pip install 'wildpose[batch]')")
+        p.add_argument("--address", help="with --ray: the running cluster to join (auto, or HOST:PORT of its head; "
+                       "default: a new local one on this machine's cores)")
 
     pose = sub.add_parser("pose", help="camera tracking (ATE) benchmark")
     common(pose)
@@ -96,8 +100,10 @@ def _run(args) -> Path:
     protocol = protocol_for(args.dataset, args.command)
     out = args.out or Path(f"wp-eval-{protocol.name}-{args.command}")
     config = _read_config(args.config) if args.config else None
+    if args.address and not args.ray:
+        raise InputError("--address names the Ray cluster of --ray: give --ray too")
     kw = dict(sequences=args.sequences, pred_dir=args.pred, pipeline=args.pipeline, config=config,
-              overwrite=args.overwrite)
+              overwrite=args.overwrite, ray=args.ray, address=args.address)
     if args.command == "pose":
         return runner.run_pose_benchmark(protocol, args.root, out, alignment=args.alignment,
                                          max_gap=args.max_gap, min_coverage=args.min_coverage, **kw)

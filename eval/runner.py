@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "DEPTH_PIPELINE", "POSE_PIPELINE", "DepthSequenceResult", "PoseSequenceResult",
-    "evaluate_depth_prediction", "evaluate_pose_prediction", "resolve_pipeline",
+    "evaluate_depth_prediction", "evaluate_pose_prediction", "predict_sequence", "resolve_pipeline",
     "run_depth_benchmark", "run_pose_benchmark", "select_frames",
 ]
 
@@ -321,11 +321,48 @@ def _obtain_tracking_all(protocol, root, name, stride, tmp, config, dataset_opti
     return seq, pred, timing
 
 
+def predict_sequence(job, *, threads: int, protocol: Protocol, root: Path, name: str, stride: int,
+                     pipeline, config, dataset_options: dict) -> dict:
+    """A Ray task of ``wp-eval --ray`` (:mod:`videodepth.batch`): run the pipeline on one
+    sequence into ``job.output``; returns its timing's fields."""
+    seq = _load_selected(protocol, root, name, stride, dataset_options)
+    timing = _run_pipeline(resolve_pipeline(pipeline), seq, Path(job.output), config)
+    return {"seconds": timing.seconds, "frames": timing.frames, "peak_memory_gib": timing.peak_memory_gib,
+            "memory_kind": timing.memory_kind}
+
+
+def _predict_on_ray(protocol, root, sequences, stride, tmp: Path, pipeline, config, dataset_options,
+                    address) -> dict[str, _Timing]:
+    """Run the pipeline on every sequence present under ``root`` as one Ray task each, into
+    ``tmp/predictions/<sequence>`` (the evaluation reports the absent ones); their timings."""
+    from videodepth.batch.config import BatchConfig
+    from videodepth.batch.jobs import Job, Ledger
+    from videodepth.batch.runner import connect, run_jobs
+
+    jobs, ledger = [], Ledger(tmp / "predictions" / "manifest.jsonl")
+    for name in sequences or protocol.sequences:
+        try:
+            folder = _load_selected(protocol, root, name, stride, dataset_options).name.replace("/", "_")
+        except MissingSequenceError:
+            continue
+        jobs.append(Job(name, tmp / "predictions" / folder, action="eval.runner:predict_sequence",
+                        params=dict(protocol=protocol, root=Path(root).absolute(), name=name, stride=stride,
+                                    pipeline=pipeline, config=config, dataset_options=dataset_options)))
+        ledger.set(name, jobs[-1].output, "pending")
+    with connect(address):
+        outcomes = run_jobs(jobs, ledger, BatchConfig(address=address), prog="wp-eval").outcomes
+    out = {j.input: outcomes[ledger.key(j.output)] for j in jobs}
+    failed = [f"{name}: {o.get('error')}" for name, o in out.items() if o["status"] != "done"]
+    if failed:
+        raise InputError(f"the pipeline failed on {len(failed)} sequence(s): " + "; ".join(failed))
+    return {name: _Timing(o["seconds"], o["frames"], o["peak_memory_gib"], o["memory_kind"]) for name, o in out.items()}
+
+
 def run_pose_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequences=None,
                        pred_dir: Path | None = None, pipeline: str | Pipeline | None = None,
                        config=None, alignment: str | None = None, max_gap: float | None = None,
                        min_coverage: float = 0.5, dataset_options: dict | None = None,
-                       overwrite: bool = False) -> Path:
+                       overwrite: bool = False, ray: bool = False, address: str | None = None) -> Path:
     """Evaluate poses on every (or the given) sequence of ``protocol`` and write a report.
 
     Args:
@@ -337,6 +374,8 @@ def run_pose_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequenc
         pipeline: callable or ``"module:function"`` (default :data:`POSE_PIPELINE`).
         config: passed through to the pipeline.
         alignment / max_gap: override the protocol's.
+        ray / address: run the pipeline on the sequences in parallel, one Ray task each
+            (:mod:`videodepth.batch`), on a new local cluster or the one at ``address``.
     Returns:
         ``out_dir``.
     """
@@ -345,11 +384,15 @@ def run_pose_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequenc
     if max_gap is not None:
         protocol = replace(protocol, max_gap=max_gap)
     with _report_folder(out_dir, overwrite, root, pred_dir) as tmp:
+        timings = _predict_on_ray(protocol, root, sequences, protocol.stride, tmp, pipeline or POSE_PIPELINE,
+                                  config, dataset_options or {}, address) if ray and pred_dir is None else {}
+        predictions = tmp / "predictions" if timings else pred_dir
+
         def one(name):
-            seq, pred, timing = _obtain(protocol, root, name, protocol.stride, pred_dir, pipeline,
+            seq, pred, timing = _obtain(protocol, root, name, protocol.stride, predictions, pipeline,
                                         POSE_PIPELINE, tmp, config, dataset_options or {}, False)
             res = evaluate_pose_prediction(seq, pred, protocol, alignment=alignment, min_coverage=min_coverage)
-            res.timing = timing
+            res.timing = timings.get(name, timing)
             return res
 
         results, notes = _evaluate_each(protocol, sequences, root, one)
@@ -362,12 +405,13 @@ def run_depth_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequen
                         pred_dir: Path | None = None, pipeline: str | Pipeline | None = None,
                         config=None, depth_config: DepthEvalConfig | None = None,
                         dataset_options: dict | None = None, overwrite: bool = False,
-                        track_all_frames: bool = False) -> Path:
+                        track_all_frames: bool = False, ray: bool = False, address: str | None = None) -> Path:
     """Evaluate video depth (default: the protocol's stride, valid range and alignment).
 
     With ``track_all_frames`` the default pipeline runs on every frame of the protocol's
     range and computes depth for every stride-th one (``wp-depth --depth-every``), which
-    are scored as usual; the paper's protocol feeds the strided frames instead.
+    are scored as usual; the paper's protocol feeds the strided frames instead. ``ray`` and
+    ``address`` as for :func:`run_pose_benchmark`.
     """
     from eval.report import write_depth_report
 
@@ -377,16 +421,22 @@ def run_depth_benchmark(protocol: Protocol, root: Path, out_dir: Path, *, sequen
     if track_all_frames and (pred_dir is not None or pipeline not in (None, DEPTH_PIPELINE)):
         raise InputError("tracking all frames (--track-all-frames) runs the default depth "
                          "pipeline; it cannot apply to --pred folders or another --pipeline")
+    if track_all_frames and ray:
+        raise InputError("--track-all-frames runs its sequences in this process; it does not combine with --ray")
     with _report_folder(out_dir, overwrite, root, pred_dir) as tmp:
+        timings = _predict_on_ray(protocol, root, sequences, stride, tmp, pipeline or DEPTH_PIPELINE, config,
+                                  dataset_options or {}, address) if ray and pred_dir is None else {}
+        predictions = tmp / "predictions" if timings else pred_dir
+
         def one(name):
             if track_all_frames:
                 seq, pred, timing = _obtain_tracking_all(protocol, root, name, stride, tmp, config,
                                                          dataset_options or {})
             else:
-                seq, pred, timing = _obtain(protocol, root, name, stride, pred_dir, pipeline,
+                seq, pred, timing = _obtain(protocol, root, name, stride, predictions, pipeline,
                                             DEPTH_PIPELINE, tmp, config, dataset_options or {}, True)
             res = evaluate_depth_prediction(seq, pred, depth_config, protocol)
-            res.timing = timing
+            res.timing = timings.get(name, timing)
             return res
 
         results, notes = _evaluate_each(protocol, sequences, root, one)

@@ -5,18 +5,21 @@ same videos run one after another by wp-depth in one process.
 
 Both paths run the same wp-depth command per video (``--threads 1``, the batch's one CPU
 per task). Reported: videos per hour and frames per second of each path (wall time from
-the first video to the last; the Ray cluster's start is reported apart), and the Ray
-path's overhead per video from the times the workers measure:
+the first video to the last; the Ray cluster's start, ``cluster_start_s``, apart), and the
+Ray path's overhead per video from the clock times the workers report. The slots' time
+(wall x slots) splits into:
 
-- ``stage_s``: wp-depth's own work on the video inside the task (what the sequential path
-  also spends);
-- ``task_s``: the whole task (also the worker's imports of torch and the pipeline on its
-  first task, thread setup, the sweep of stale temporary folders);
-- overhead per video = (wall x slots - sum of stage_s) / videos: every slot-second of the
-  run not spent in wp-depth's work (scheduling, result transfer, the ledger, idle slots at
-  the end, first-task imports), as a fraction of the mean stage_s; ``ray_overhead`` leaves
-  out the first-task imports (a once-per-worker cost like the cluster's start), which
-  ``worker_import_s`` gives.
+- ``stage_s``: wp-depth's own work on each video inside its task (what the sequential path
+  spends too, though two videos at once on two cores each run slower);
+- ``in_task_outside_stage_s``: the rest of the tasks (a worker's imports on its first task,
+  thread setup, the sweep of stale temporary folders);
+- ``wait_first_task_s`` and ``wait_between_tasks_s``: each worker's wait for its first task
+  and between its tasks (Ray's dispatch, result transfer, the driver's bookkeeping);
+- ``idle_after_last_task_s``: a worker with nothing left while another finishes (uneven
+  videos, not a cost per video).
+
+overhead per video = (in-task rest + waits) / videos, and ``overhead_fraction`` is that
+over the mean ``stage_s``.
 
 The machine's load (``uptime``) is recorded with the numbers: on a shared machine the two
 paths compete with other work differently.
@@ -44,16 +47,17 @@ from videodepth.batch.runner import connect, run_jobs  # noqa: E402
 OPTIONS = ["--cvd-iters", "20", "20", "--no-preview"]
 
 
-def make_videos(folder: Path, n: int, frames: int) -> tuple[list[Path], list[str]]:
+def make_videos(folder: Path, n: int, frames: int) -> None:
+    """``folder/v<k>.mp4`` (generated dynamic scenes) and ``folder/intrinsics``."""
     from wildpose.synth import SceneConfig, generate, write_tum
 
-    paths = []
     for k in range(n):
         seq = generate(SceneConfig(height=120, width=160, frames=frames, motion="lateral", dynamic=1,
                                    seed=k, speed_px=6.0))
         scene = write_tum(seq, folder / f"scene{k}")
-        paths.append(shutil.copy(scene / "rgb.mp4", folder / f"v{k}.mp4"))
-    return [Path(p) for p in paths], [repr(float(v)) for v in seq.intrinsics]
+        shutil.copy(scene / "rgb.mp4", folder / f"v{k}.mp4")
+        shutil.rmtree(scene)
+    (folder / "intrinsics").write_text(" ".join(repr(float(v)) for v in seq.intrinsics))
 
 
 def load() -> str:
@@ -96,22 +100,29 @@ def on_ray(videos, K, out: Path, cpus: int) -> dict:
     outs = list(res.outcomes.values())
     if any(o["status"] != "done" for o in outs):
         raise SystemExit(f"a batch job failed: {outs}")
-    slots = cpus  # one CPU per task
-    stage = [o["seconds"] for o in outs]
-    task = [o["task_s"] for o in outs]
-    first = {}
-    for o in outs:  # each worker's first task carries its imports
-        first.setdefault(o["pid"], o["task_s"] - o["seconds"])
+    return summarise(outs, res.started, res.wall_s, start_s, cpus)
+
+
+def summarise(outs: list[dict], started: float, wall: float, start_s: float, slots: int) -> dict:
+    """Split the slots' time (wall x slots) into wp-depth's work, the rest of each task,
+    the waits for each worker's first task and between its tasks (Ray's dispatch and
+    result transfer), and the idle end of each worker after its last task."""
+    n, stage = len(outs), [o["seconds"] for o in outs]
+    workers: dict[int, list[dict]] = {}
+    for o in sorted(outs, key=lambda o: o["started"]):
+        workers.setdefault(o["pid"], []).append(o)
+    first_wait = sum(w[0]["started"] - started for w in workers.values())
+    between = sum(b["started"] - a["ended"] for w in workers.values() for a, b in zip(w, w[1:]))
+    in_task = sum(o["task_s"] - o["seconds"] for o in outs)
+    idle_end = sum(started + wall - w[-1]["ended"] for w in workers.values())
+    per_video = (first_wait + between + in_task) / n
     frames = sum(o["frames"] for o in outs)
-    n = len(outs)
-    over = (res.wall_s * slots - sum(stage)) / n
-    imports = sum(first.values())
-    return {"cluster_start_s": start_s, "wall_s": res.wall_s, "videos_per_hour": n / res.wall_s * 3600,
-            "frames_per_s": frames / res.wall_s, "frames": frames, "slots": slots, "workers": len(first),
-            "stage_s": stage, "task_s": task, "worker_import_s": sorted(first.values()),
-            "overhead_per_video_s": over, "overhead_fraction": over / (sum(stage) / n),
-            "ray_overhead_per_video_s": over - imports / n,
-            "ray_overhead_fraction": (over - imports / n) / (sum(stage) / n)}
+    return {"cluster_start_s": start_s, "wall_s": wall, "videos_per_hour": n / wall * 3600,
+            "frames_per_s": frames / wall, "frames_per_s_per_cpu": frames / wall / slots, "frames": frames,
+            "slots": slots, "workers": len(workers), "stage_s": stage, "task_s": [o["task_s"] for o in outs],
+            "wait_first_task_s": first_wait, "wait_between_tasks_s": between, "in_task_outside_stage_s": in_task,
+            "idle_after_last_task_s": idle_end, "overhead_per_video_s": per_video,
+            "overhead_fraction": per_video / (sum(stage) / n)}
 
 
 def main() -> None:
@@ -119,11 +130,17 @@ def main() -> None:
     ap.add_argument("--videos", type=int, default=8)
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--cpus", type=int, default=2, help="CPUs of the local Ray cluster (one per task)")
+    ap.add_argument("--cache", help="keep the generated videos in this folder and reuse them")
     ap.add_argument("--json", action="store_true", help="one line of JSON")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        videos, K = make_videos(tmp, args.videos, args.frames)
+        cache = Path(args.cache or tmp) / f"videos{args.videos}x{args.frames}"
+        if not cache.is_dir():
+            make_videos(cache.with_suffix(".partial"), args.videos, args.frames)
+            cache.with_suffix(".partial").rename(cache)
+        K = (cache / "intrinsics").read_text().split()
+        videos = [cache / f"v{k}.mp4" for k in range(args.videos)]
         load_before = load()
         seq = sequential(videos, K, tmp / "sequential")
         batch = on_ray(videos, K, tmp / "batch", args.cpus)

@@ -48,7 +48,8 @@ def videos(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    env = {"PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    # The workers import this repository, and this module for wp-eval's injected pipeline.
+    env = {"PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests"), os.environ.get("PYTHONPATH", "")])}
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
     yield
     ray.shutdown()
@@ -249,3 +250,45 @@ def test_ctrl_c_cancels_the_running_videos_and_leaves_no_partial_folder(videos, 
     assert {r["status"] for r in rec.values()} <= {"done", "failed", "pending"}
     for name, r in rec.items():  # a finished video's folder is whole; no other folder exists
         assert (out / name / "depth_run.json").is_file() == (r["status"] == "done")
+
+
+def fake_pose_pipeline(frames, intrinsics, out_dir, *, timestamps=None, distortion=None, config=None,
+                       overwrite=False):
+    """A pose pipeline for wp-eval: a fixed curve over the sequence's timestamps, and the id
+    of the process that ran it."""
+    from eval.io import write_tum
+
+    n, t = sum(1 for _ in frames), np.asarray(timestamps)
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    c2w[:, 0, 3], c2w[:, 1, 3] = t, np.sin(3 * t)
+    Path(out_dir).mkdir(parents=True)
+    np.savez(Path(out_dir) / "poses.npz", c2w=c2w, frame_indices=np.arange(n), timestamps=t,
+             keyframe_indices=np.arange(0, n, 5), intrinsics=np.ones(4), intrinsics_input=np.ones(4))
+    write_tum(Path(out_dir) / "trajectory.tum", t, c2w)
+    (Path(out_dir) / "pid.txt").write_text(str(os.getpid()))
+    return out_dir
+
+
+def test_wp_eval_ray_runs_each_sequence_as_a_task_with_the_same_report(cluster, tmp_path):
+    import csv
+
+    from eval_fixtures import write_tum_sequence
+
+    from eval.protocols import load_protocol
+    from eval.runner import run_pose_benchmark
+
+    names = ["rgbd_bonn_balloon", "rgbd_bonn_crowd"]
+    for name in names:
+        write_tum_sequence(tmp_path / "bonn" / name, 30)
+    reports = {}
+    for ray_run in (False, True):
+        out = run_pose_benchmark(load_protocol("bonn"), tmp_path / "bonn", tmp_path / f"r{ray_run}",
+                                 sequences=names, pipeline=fake_pose_pipeline, ray=ray_run)
+        with open(out / "per_sequence.csv") as f:
+            reports[ray_run] = [{k: v for k, v in r.items() if k not in ("seconds", "fps", "peak_memory_gib")}
+                                for r in csv.DictReader(f)]
+        pids = {int((out / "predictions" / n / "pid.txt").read_text()) for n in names}
+        assert (os.getpid() in pids) != ray_run  # in this process, or in the cluster's workers
+    assert reports[True] == reports[False] and len(reports[True]) == 2
+    rec = _ledger(tmp_path / "rTrue" / "predictions")
+    assert sorted(rec) == names and all(r["status"] == "done" and r["frames"] == 30 for r in rec.values())

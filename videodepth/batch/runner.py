@@ -30,10 +30,12 @@ __all__ = ["BatchResult", "import_ray", "connect", "run_jobs"]
 class BatchResult:
     """What a call of :func:`run_jobs` did: each job's outcome by output folder (``status``,
     ``error``, ``seconds``, ``frames``, ``node``, and ``task_s`` / ``pid`` where the worker
-    reported them), and the wall time from the first submission to the last result."""
+    reported them), the wall time from the first submission to the last result, and the
+    clock time (``time.time()``) of the first submission."""
 
     outcomes: dict[str, dict] = field(default_factory=dict)
     wall_s: float = 0.0
+    started: float = 0.0
     interrupted: bool = False
 
 
@@ -112,7 +114,7 @@ def run_jobs(jobs: list[Job], ledger: Ledger, cfg: BatchConfig, *, prog: str = "
     frames = 0
     bar = progress_bar(progress, len(jobs) + done_before, "videos", unit="video")
     bar.update(done_before)
-    t0 = time.perf_counter()
+    t0, result.started = time.perf_counter(), time.time()
 
     def record(job: Job, outcome: dict) -> None:
         nonlocal frames

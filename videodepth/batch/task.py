@@ -101,12 +101,13 @@ def _one_line(text: str) -> str:
 
 def execute(job: Job, threads: int, prog: str) -> dict:
     """Run ``job`` in this worker and return its outcome: ``status`` (done | failed),
-    ``error`` (the line ``prog`` prints for the failure), ``seconds``, ``frames``, ``node``
-    and ``pid``. A failure of the job is an outcome, not an exception, so Ray does not
-    retry it; a worker that dies is retried by Ray."""
+    ``error`` (the line ``prog`` prints for the failure), ``seconds``, ``frames``, ``node``,
+    ``pid``, and the task's own ``task_s`` with its ``started`` / ``ended`` clock times.
+    A failure of the job is an outcome, not an exception, so Ray does not retry it; a
+    worker that dies is retried by Ray."""
     import ray
 
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     if job.cwd and os.path.isdir(job.cwd):
         os.chdir(job.cwd)
     set_threads(threads)
@@ -123,7 +124,7 @@ def execute(job: Job, threads: int, prog: str) -> dict:
         log.exception("%s failed", job.input)
         fields = {}
         outcome.update(status="failed", error=_one_line(f"{prog}: internal error: {type(e).__name__}: {e}"))
-    outcome["task_s"] = time.perf_counter() - t0
+    outcome.update(task_s=time.perf_counter() - t0, started=started, ended=time.time())
     outcome["seconds"] = fields.pop("seconds", outcome["task_s"])
     outcome.update(fields)
     return outcome
