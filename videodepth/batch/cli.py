@@ -24,18 +24,8 @@ import os
 import sys
 from pathlib import Path
 
-from wildpose.cli.common import HelpFormatter, non_negative_int, positive_float, run_command
+from wildpose.cli.common import HelpFormatter, non_negative_float, non_negative_int, positive_float, run_command
 from wildpose.errors import InputError, WildPoseError
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text} is negative")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         "`ray start --head`) or HOST:PORT of its head (default: start a local one on this machine's cores)")
     add("--cpus-per-task", 1, type=positive_float, default=d.cpus_per_task, metavar="N",
         help="CPUs per video; its thread pools get as many")
-    add("--gpus-per-task", 1, type=_nonneg_float, default=d.gpus_per_task, metavar="F",
+    add("--gpus-per-task", 1, type=non_negative_float, default=d.gpus_per_task, metavar="F",
         help="GPUs per video (a fraction shares one); with any, depth runs on cuda unless --device says")
     add("--retries", 1, type=non_negative_int, default=d.retries, metavar="K",
         help="reruns of a video whose worker process died; a video that fails by itself is not rerun")
@@ -137,7 +127,7 @@ def _jobs(args, inputs: list[str], options: list[str], stage: str):
         entries += read_input_manifest(args.manifest)
     if not entries:
         raise InputError("no input: give videos, folders of them, or --manifest")
-    jobs, names = [], {}
+    jobs, names, checked = [], {}, set()
     for e in entries:
         given = e["intrinsics"] if e["intrinsics"] is not None else args.intrinsics
         if not given:
@@ -153,8 +143,9 @@ def _jobs(args, inputs: list[str], options: list[str], stage: str):
         device = "cuda" if args.gpus_per_task else None
         job = Job(str(src), target, intr, [*options, *e["options"]], cwd=cwd,
                   params={"stage": stage, "device": device})
-        # Bad options are reported now, with the line they come from, not by every task.
-        stage_parser(stage, f"{e['where'] or e['input']}: ").parse_args(stage_argv(job, stage, 1, device)[1:])
+        if tuple(job.options) not in checked:  # reported now, with the line they come from, not by each task
+            stage_parser(stage, f"{e['where'] or e['input']}: ").parse_args(stage_argv(job, stage, 1, device)[1:])
+            checked.add(tuple(job.options))
         jobs.append(job)
     return out, jobs
 

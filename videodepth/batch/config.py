@@ -26,8 +26,6 @@ class BatchConfig:
         cancel_grace_s: on interruption, seconds the cancelled jobs get to remove their
             temporary folders before their workers are killed.
         poll_s: seconds between checks for finished jobs (and progress updates).
-        ledger_interval_s: the ledger file is rewritten at most this often while jobs end
-            (and always at the end).
     """
 
     address: str | None = None
@@ -37,7 +35,6 @@ class BatchConfig:
     queue_per_slot: int = 2
     cancel_grace_s: float = 10.0
     poll_s: float = 0.5
-    ledger_interval_s: float = 1.0
 
     @property
     def threads(self) -> int:

@@ -170,7 +170,7 @@ class Ledger:
     ``interval_s`` seconds and on :meth:`flush` with ``force``, so a reader or a crash sees
     either the previous or the new state, never a half-written line."""
 
-    FIELDS = ("input", "output", "status", "error", "seconds", "frames", "node")
+    FIELDS = ("input", "output", "status", "error", "seconds", "frames", "node")  # the first three: the job
 
     def __init__(self, path: str | Path, interval_s: float = 1.0):
         self.path = Path(path)
@@ -203,9 +203,9 @@ class Ledger:
     def set(self, job_input: str, output: Path, status: str, fields: dict | None = None) -> dict:
         """Record ``status`` for ``output`` with ``error``, ``seconds``, ``frames`` and
         ``node`` from ``fields`` (other keys are ignored)."""
-        rec = {"input": str(job_input), "output": self.key(output), "status": status,
-               "error": None, "seconds": None, "frames": None, "node": None}
+        rec = dict.fromkeys(self.FIELDS)
         rec.update({k: v for k, v in (fields or {}).items() if k in self.FIELDS[3:]})
+        rec.update(input=str(job_input), output=self.key(output), status=status)
         if self.records.get(rec["output"]) != rec:
             self.records[rec["output"]] = rec
             self._dirty = True

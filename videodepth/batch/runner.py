@@ -74,14 +74,14 @@ def connect(address: str | None) -> Iterator[float]:
 def _slots(ray, cfg: BatchConfig) -> int:
     """How many jobs the cluster can run at once with the resources each asks for."""
     res = ray.cluster_resources()
-    n = math.floor(res.get("CPU", 0) / cfg.cpus_per_task + 1e-9) if cfg.cpus_per_task else math.inf
+    n = math.floor(res.get("CPU", 0) / cfg.cpus_per_task + 1e-9)
     if cfg.gpus_per_task:
         n = min(n, math.floor(res.get("GPU", 0) / cfg.gpus_per_task + 1e-9))
     if n == 0:
         raise InputError(f"the cluster has {res.get('CPU', 0):g} CPUs and {res.get('GPU', 0):g} GPUs: "
                          f"not enough for one job of {cfg.cpus_per_task:g} CPUs and "
                          f"{cfg.gpus_per_task:g} GPUs (--cpus-per-task, --gpus-per-task)")
-    return int(min(n, 1 << 20))
+    return n
 
 
 def _lost(exc, cfg: BatchConfig, prog: str) -> dict:

@@ -18,7 +18,8 @@ from collections.abc import Callable
 
 from ..errors import WildPoseError
 
-__all__ = ["run_command", "positive_int", "at_least_two", "non_negative_int", "positive_float", "HelpFormatter"]
+__all__ = ["run_command", "positive_int", "at_least_two", "non_negative_int", "positive_float", "non_negative_float",
+           "HelpFormatter"]
 
 
 class Terminated(BaseException):
@@ -77,6 +78,7 @@ positive_int = _number(int, lambda v: v > 0, "a positive integer")
 at_least_two = _number(int, lambda v: v >= 2, "an integer of at least 2")
 non_negative_int = _number(int, lambda v: v >= 0, "a non-negative integer")
 positive_float = _number(float, lambda v: v > 0, "a positive number")
+non_negative_float = _number(float, lambda v: v >= 0, "a non-negative number")
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
