@@ -13,14 +13,14 @@ from torch import Tensor
 from ..contracts import MotionMasker, UpdateOperator
 from ..io.intrinsics import resize_intrinsics
 
-__all__ = ["MAP_FACTOR", "image_tensor", "grey", "grey_u8", "thumbnail", "encode_frame",
+__all__ = ["MAP_FACTOR", "THUMB_FACTOR", "image_tensor", "grey", "grey_u8", "thumbnail", "encode_frame",
            "prior_disparity", "intrinsics_eighth"]
 
 MAP_FACTOR = 8
 """The tracker's maps (disparities, flows, masks) are at working resolution / MAP_FACTOR."""
 
 THUMB_FACTOR = 4
-"""Thumbnails are at working resolution / THUMB_FACTOR."""
+"""Thumbnails (and the motion filter's images) are at working resolution / THUMB_FACTOR."""
 
 PRIOR_MIN_PIXELS = 16
 """A 1/8-res cell of the disparity prior needs more valid depth pixels than this (of 64)."""

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from ..frontend.dis import create_dis, flow_magnitude
-from ..frontend.features import grey_u8
+from ..frontend.features import MAP_FACTOR, THUMB_FACTOR, grey_u8
 
 
 class MotionFilter:
@@ -22,7 +22,8 @@ class MotionFilter:
     @staticmethod
     def _small(image: np.ndarray) -> np.ndarray:
         gray = grey_u8(image)
-        return cv2.resize(gray, (image.shape[1] // 4, image.shape[0] // 4), interpolation=cv2.INTER_AREA)
+        f = THUMB_FACTOR
+        return cv2.resize(gray, (image.shape[1] // f, image.shape[0] // f), interpolation=cv2.INTER_AREA)
 
     def check(self, image: np.ndarray) -> bool:
         """True when ``image`` (working-res RGB uint8) moved past the threshold from the last
@@ -31,8 +32,8 @@ class MotionFilter:
         if self._last is None:
             return True
         flow = self._dis.calc(self._last, small, None)
-        # quarter-res pixels -> 1/8-res pixels
-        self.last_motion = float(flow_magnitude(flow).mean()) / 2
+        # thumbnail pixels -> 1/8-res pixels
+        self.last_motion = float(flow_magnitude(flow).mean()) / (MAP_FACTOR // THUMB_FACTOR)
         return self.last_motion > self.thresh
 
     def set_keyframe(self, image: np.ndarray) -> None:
