@@ -20,6 +20,7 @@ from wildpose.runtime import tune_allocator
 
 from .cvd import CVDConfig
 from .pipeline import DepthStageConfig, VideoDepthConfig, run_depth, run_video_depth
+from .upsample import DEPTH_RESOLUTIONS
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -48,6 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--window", type=positive_int, default=CVDConfig.window,
                     help="frames per optimisation window, more than the 16 that consecutive windows "
                          "share (bounds memory)")
+    ap.add_argument("--depth-resolution", choices=DEPTH_RESOLUTIONS, default=DepthStageConfig.resolution,
+                    help="resolution of depth.npz and depth/*.png: half (the optimiser's, half the working "
+                         "resolution), working, or input (the input frames' pixels); upsampled bilinearly, "
+                         "nearest across depth edges (default: half)")
+    ap.add_argument("--colmap-points", type=positive_int, default=DepthStageConfig.colmap_points, metavar="N",
+                    help="points of the COLMAP export at most, those seen by the most frames first "
+                         f"(default: {DepthStageConfig.colmap_points})")
     ap.add_argument("--depth-every", type=positive_int, default=1, metavar="K",
                     help="depth for every K-th tracked frame only; the pose stage still tracks "
                          "all frames, which gives better poses than --stride K (default 1)")
@@ -63,7 +71,8 @@ def depth_config(args) -> DepthStageConfig:
                     window=args.window, device=args.device)
     return DepthStageConfig(cvd=cvd, mesh=args.mesh, mesh_formats=args.mesh_formats,
                             exports=args.export, preview=not args.no_preview,
-                            every=args.depth_every)
+                            every=args.depth_every, resolution=args.depth_resolution,
+                            colmap_points=args.colmap_points)
 
 
 def _example_scene():

@@ -6,11 +6,11 @@
 - masks: 8-bit PNG, 255 = moving;
 - point clouds: binary little-endian PLY (x, y, z float32, red, green, blue uchar);
 - meshes: PLY / OBJ / GLB through Open3D (format from the suffix);
-- COLMAP text model (``cameras.txt`` PINHOLE, ``images.txt`` world-to-camera with qw first
-  and an empty POINTS2D line per image, ``points3D.txt`` without tracks);
+- COLMAP model, binary and text, with tracks (:mod:`videodepth.colmap`);
 - nerfstudio ``transforms.json``: camera-to-world in OpenGL axes (OpenCV c2w @
   diag(1, -1, -1, 1));
-- preview video: RGB | colour-mapped depth | dynamic mask, side by side (mp4v).
+- preview video: RGB | colour-mapped depth | dynamic mask, side by side, over a depth
+  legend, at the input's frame rate (mp4v).
 """
 
 from __future__ import annotations
@@ -21,17 +21,18 @@ from typing import Sequence
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from wildpose.errors import InputError, MissingPackageError
 from wildpose.io.atomic import atomic_path, atomic_write_text
+from wildpose.io.colormap import colorize_depth, depth_legend, depth_range
 
+from .colmap import write_colmap_text
 from .fusion import PointCloud, _open3d
 
 __all__ = ["DEPTH_PNG_SCALE", "write_depth_png", "read_depth_png", "write_depth_exr",
            "read_depth_exr", "openexr", "write_depth_npz",
            "write_mask_png", "write_ply_points", "write_mesh", "write_colmap_text",
-           "write_transforms_json", "opencv_to_opengl", "write_preview_video", "colorize_depth"]
+           "write_transforms_json", "opencv_to_opengl", "write_preview_video", "preview_fps", "colorize_depth"]
 
 DEPTH_PNG_SCALE = 5000.0
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -193,40 +194,6 @@ def write_mesh(path: str | Path, mesh) -> None:
                 raise OSError(f"Open3D could not write {path}")
 
 
-def write_colmap_text(folder: str | Path, c2w: np.ndarray, intrinsics, size: tuple[int, int],
-                      image_names: Sequence[str], cloud: PointCloud | None = None) -> None:
-    """COLMAP text model (one PINHOLE camera) in ``folder`` (e.g. ``out/sparse/0``).
-
-    Args:
-        c2w: ``[N, 4, 4]`` camera-to-world (OpenCV axes, as COLMAP's); written as world-to-camera.
-        intrinsics: ``[4]`` of images of ``size = (H, W)``.
-        image_names: N file names relative to the image folder.
-        cloud: points for ``points3D.txt`` (no tracks), or None for an empty file.
-    """
-    c2w = np.asarray(c2w, np.float64)
-    if c2w.ndim != 3 or c2w.shape[1:] != (4, 4) or len(image_names) != len(c2w):
-        raise InputError(f"COLMAP export: {len(image_names)} names for poses of shape {c2w.shape}")
-    folder = Path(folder)
-    fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
-    h, w = size
-    atomic_write_text(folder / "cameras.txt",
-                      "# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
-                      f"1 PINHOLE {w} {h} {fx:.10g} {fy:.10g} {cx:.10g} {cy:.10g}\n")
-    w2c = np.linalg.inv(c2w)
-    q = Rotation.from_matrix(w2c[:, :3, :3]).as_quat()  # x, y, z, w
-    lines = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# POINTS2D[] as (X, Y, POINT3D_ID)"]
-    for k, (qk, tk, name) in enumerate(zip(q, w2c[:, :3, 3], image_names), start=1):
-        lines.append(f"{k} {qk[3]:.12g} {qk[0]:.12g} {qk[1]:.12g} {qk[2]:.12g} "
-                     f"{tk[0]:.12g} {tk[1]:.12g} {tk[2]:.12g} 1 {name}")
-        lines.append("")  # POINTS2D: none
-    atomic_write_text(folder / "images.txt", "\n".join(lines) + "\n")
-    rows = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
-    if cloud is not None:
-        rows += [f"{k} {p[0]:.7g} {p[1]:.7g} {p[2]:.7g} {c[0]} {c[1]} {c[2]} 0"
-                 for k, (p, c) in enumerate(zip(cloud.points, cloud.colors), start=1)]
-    atomic_write_text(folder / "points3D.txt", "\n".join(rows) + "\n")
-
-
 def opencv_to_opengl(c2w: np.ndarray) -> np.ndarray:
     """Camera-to-world ``[..., 4, 4]`` from OpenCV axes (x right, y down, z forward) to OpenGL."""
     return np.asarray(c2w, np.float64) @ _GL_FROM_CV
@@ -237,10 +204,12 @@ def write_transforms_json(path: str | Path, c2w: np.ndarray, intrinsics, size: t
                           mask_paths: Sequence[str] | None = None) -> None:
     """nerfstudio ``transforms.json`` (one shared pinhole camera, OpenGL camera-to-world).
 
-    ``mask_paths`` are nerfstudio masks (0 = ignore, i.e. moving pixels), relative paths.
+    ``intrinsics`` have pixel centres at integers; nerfstudio, as COLMAP, puts them at
+    +0.5, so cx and cy are written half a pixel larger. ``depth_paths`` must be maps of
+    ``size``. ``mask_paths`` are nerfstudio masks (0 = ignore, i.e. moving pixels), relative paths.
     """
     c2w = np.asarray(c2w, np.float64)
-    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics, np.float64))
+    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics, np.float64) + [0, 0, 0.5, 0.5])
     h, w = size
     frames = []
     for k, m in enumerate(opencv_to_opengl(c2w)):
@@ -256,25 +225,25 @@ def write_transforms_json(path: str | Path, c2w: np.ndarray, intrinsics, size: t
     atomic_write_text(path, json.dumps(doc, indent=2))
 
 
-def colorize_depth(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """``[H, W, 3]`` uint8 RGB turbo colour map of inverse depth between depths ``lo`` and ``hi``."""
-    with np.errstate(divide="ignore"):
-        inv = np.where(depth > 0, 1.0 / np.maximum(depth, 1e-9), 0.0)
-    a, b = 1.0 / hi, 1.0 / lo
-    t = np.clip((inv - a) / max(b - a, 1e-12), 0, 1)
-    bgr = cv2.applyColorMap((t * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    bgr[depth <= 0] = 0
-    return bgr[..., ::-1]
+def preview_fps(timestamps, default: float = 10.0) -> float:
+    """Frame rate that plays frames of these ``[N]`` timestamps (seconds) in real time:
+    1 / the median step, within 1..120; ``default`` without two increasing timestamps."""
+    dt = np.diff(np.asarray(timestamps, np.float64))
+    dt = dt[np.isfinite(dt) & (dt > 0)]
+    return float(np.clip(1.0 / np.median(dt), 1.0, 120.0)) if dt.size else default
 
 
 def write_preview_video(path: str | Path, rgb: np.ndarray, depth: np.ndarray,
-                        dynamic: np.ndarray | None = None, fps: float = 10.0) -> None:
-    """``[N, H, W, 3]`` RGB | depth | mask side by side as an mp4 (frames resized to the depth's size)."""
+                        dynamic: np.ndarray | None = None, fps: float = 10.0, unit: str = "") -> None:
+    """``[N, H, W, 3]`` RGB | depth | mask side by side as an mp4 (frames resized to the depth's
+    size), above a legend of the depth colours (``unit`` after the largest depth)."""
     n, h, w = depth.shape
-    pos = depth[depth > 0]
-    lo, hi = (np.percentile(pos, 2), np.percentile(pos, 98)) if pos.size else (1.0, 2.0)
+    lo, hi = depth_range(depth)
+    legend = depth_legend(lo, hi, w, height=max(20, h // 8), unit=unit)
+    strip = np.zeros((legend.shape[0], 3 * w, 3), np.uint8)
+    strip[:, w:2 * w] = legend
     with atomic_path(path) as tmp:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (3 * w, h))
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (3 * w, h + len(strip)))
         if not writer.isOpened():
             raise OSError(f"OpenCV cannot encode mp4 video for {path}")
         try:
@@ -284,6 +253,7 @@ def write_preview_video(path: str | Path, rgb: np.ndarray, depth: np.ndarray,
                 if dynamic is not None:
                     mask[dynamic[i] > 0.5] = 255
                 panel = np.concatenate([img, colorize_depth(depth[i], lo, hi), mask], axis=1)
+                panel = np.concatenate([panel, strip], axis=0)
                 writer.write(np.ascontiguousarray(panel[..., ::-1]))
         finally:
             writer.release()

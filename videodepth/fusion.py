@@ -25,8 +25,8 @@ from scipy.spatial import cKDTree
 
 from wildpose.errors import InputError
 
-__all__ = ["FusionConfig", "PointCloud", "consistent_mask", "fuse_points", "voxel_downsample",
-           "remove_outliers", "tsdf_mesh", "sample_mesh", "chamfer_distance", "scene_depth"]
+__all__ = ["FusionConfig", "PointCloud", "Tracks", "consistent_mask", "neighbour_agreements", "fuse_points",
+           "voxel_downsample", "remove_outliers", "tsdf_mesh", "sample_mesh", "chamfer_distance", "scene_depth"]
 
 
 @dataclass
@@ -62,11 +62,31 @@ class FusionConfig:
 
 
 @dataclass
+class Tracks:
+    """Where the points of a fused cloud were seen: observation ``k`` says that point
+    ``point[k]`` was fused from, or confirmed by, pixel ``uv[k]`` (x, y; pixel centres at
+    integers, at the depth maps' resolution) of frame ``frame[k]``. At most one observation
+    per point and frame (the pixel nearest the point's projection); sorted by point.
+
+    ``point [T]`` int64, ``frame [T]`` int64, ``uv [T, 2]`` float32.
+    """
+
+    point: np.ndarray
+    frame: np.ndarray
+    uv: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.point)
+
+
+@dataclass
 class PointCloud:
-    """``points [M, 3]`` float32 world coordinates and ``colors [M, 3]`` uint8 RGB."""
+    """``points [M, 3]`` float32 world coordinates and ``colors [M, 3]`` uint8 RGB; ``tracks``
+    (:class:`Tracks`) when fused with ``tracks=True``."""
 
     points: np.ndarray
     colors: np.ndarray
+    tracks: Tracks | None = None
 
     def __len__(self) -> int:
         return len(self.points)
@@ -97,29 +117,23 @@ def _rays(h: int, w: int, K: np.ndarray) -> np.ndarray:
     return np.stack([(u - K[2]) / K[0], (v - K[3]) / K[1], np.ones_like(u)], -1)
 
 
-def consistent_mask(depth: np.ndarray, c2w: np.ndarray, intrinsics, config: FusionConfig | None = None,
-                    static: np.ndarray | None = None) -> np.ndarray:
-    """Pixels whose depth the neighbouring frames confirm.
+def neighbour_agreements(depth: np.ndarray, c2w: np.ndarray, intrinsics, config: FusionConfig | None = None,
+                         static: np.ndarray | None = None):
+    """The pixel pairs of the multi-view-consistency test: for each frame ``i`` and each
+    neighbour ``j = i + offset`` (``FusionConfig.neighbours``), the pixels of ``i`` whose
+    point, projected into ``j``, lands on a pixel of ``j`` that sees the same depth (and is
+    static, when ``static`` is given).
 
-    Args:
-        depth: ``[N, h, w]`` depth, 0 = missing; c2w: ``[N, 4, 4]``; intrinsics: ``[4]``.
-        static: optional ``[N, h, w]`` bool (True = static); neighbours' dynamic pixels do
-            not confirm anything.
-    Returns:
-        ``[N, h, w]`` bool. With a single frame every valid pixel counts as consistent.
+    Yields:
+        ``(i, j, src, dst)``: flat pixel indices (``v * w + u``) in frame ``i`` (unique) and
+        the pixels of frame ``j`` they agree with, ``[P]`` int64 each.
     """
     cfg = config or FusionConfig()
-    depth = np.asarray(depth, np.float32)
-    c2w = np.asarray(c2w, np.float64)
-    _check(depth, None, c2w, static)
     n, h, w = depth.shape
     K = np.asarray(intrinsics, np.float64)
     rays = _rays(h, w, K)
     w2c = np.linalg.inv(c2w)
     valid = depth > 0
-    if n == 1:
-        return valid.copy()
-    agree = np.zeros(depth.shape, np.int16)
     for i in range(n):
         pts = rays * depth[i][..., None]
         for off in cfg.neighbours:
@@ -138,16 +152,41 @@ def consistent_mask(depth: np.ndarray, c2w: np.ndarray, intrinsics, config: Fusi
             ok = (dj > 0) & (np.abs(z[inside] - dj) < cfg.rel_tol * dj)
             if static is not None:
                 ok &= static[j][vi, ui]
-            agree[i][inside] += ok
-    return valid & (agree >= cfg.min_agree)
+            yield i, j, np.flatnonzero(inside)[ok], vi[ok] * w + ui[ok]
 
 
-def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Average points and colours per voxel of edge ``voxel``; returns ``[M', 3]`` each."""
+def consistent_mask(depth: np.ndarray, c2w: np.ndarray, intrinsics, config: FusionConfig | None = None,
+                    static: np.ndarray | None = None) -> np.ndarray:
+    """Pixels whose depth the neighbouring frames confirm (:func:`neighbour_agreements`).
+
+    Args:
+        depth: ``[N, h, w]`` depth, 0 = missing; c2w: ``[N, 4, 4]``; intrinsics: ``[4]``.
+        static: optional ``[N, h, w]`` bool (True = static); neighbours' dynamic pixels do
+            not confirm anything.
+    Returns:
+        ``[N, h, w]`` bool. With a single frame every valid pixel counts as consistent.
+    """
+    cfg = config or FusionConfig()
+    depth = np.asarray(depth, np.float32)
+    c2w = np.asarray(c2w, np.float64)
+    _check(depth, None, c2w, static)
+    n = depth.shape[0]
+    valid = depth > 0
+    if n == 1:
+        return valid.copy()
+    agree = np.zeros((n, depth[0].size), np.int16)
+    for i, _, src, _ in neighbour_agreements(depth, c2w, intrinsics, cfg, static):
+        agree[i][src] += 1  # src is unique per (i, j)
+    return valid & (agree.reshape(depth.shape) >= cfg.min_agree)
+
+
+def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float, return_inverse: bool = False):
+    """Average points and colours per voxel of edge ``voxel``; returns ``[M', 3]`` each, and
+    with ``return_inverse`` also ``[M]`` the output point each input point went into."""
     if voxel <= 0:
         raise InputError(f"voxel size must be > 0, got {voxel}")
     if len(points) == 0:
-        return points, colors
+        return (points, colors, np.zeros(0, np.int64)) if return_inverse else (points, colors)
     keys = np.floor(points / voxel).astype(np.int64)
     keys -= keys.min(0)
     span = keys.max(0) + 1
@@ -157,7 +196,8 @@ def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float) -> tu
     out_p = np.stack([np.bincount(inv, points[:, k], m) for k in range(3)], 1) / counts[:, None]
     out_c = np.stack([np.bincount(inv, colors[:, k].astype(np.float64), m) for k in range(3)], 1)
     out_c = out_c / counts[:, None]
-    return out_p.astype(np.float32), np.clip(np.rint(out_c), 0, 255).astype(np.uint8)
+    out = out_p.astype(np.float32), np.clip(np.rint(out_c), 0, 255).astype(np.uint8)
+    return (*out, inv.reshape(-1)) if return_inverse else out
 
 
 def remove_outliers(points: np.ndarray, k: int = 16, std_ratio: float = 2.0) -> np.ndarray:
@@ -171,7 +211,7 @@ def remove_outliers(points: np.ndarray, k: int = 16, std_ratio: float = 2.0) -> 
 
 def fuse_points(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
                 static: np.ndarray | None = None, uncertainty: np.ndarray | None = None,
-                config: FusionConfig | None = None) -> PointCloud:
+                config: FusionConfig | None = None, tracks: bool = False) -> PointCloud:
     """Static, multi-view-consistent point cloud.
 
     Args:
@@ -179,6 +219,8 @@ def fuse_points(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
         intrinsics: ``[4]`` of the depth maps.
         static: ``[N, h, w]`` bool (True = static) or None (all static).
         uncertainty: ``[N, h, w]`` CVD uncertainty in [0, 1) or None.
+        tracks: also record each point's observations (:class:`Tracks`): the pixels it was
+            fused from and the neighbours' pixels that confirmed them.
     Returns:
         :class:`PointCloud` in world coordinates.
     """
@@ -186,13 +228,22 @@ def fuse_points(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
     depth = np.asarray(depth, np.float32)
     c2w = np.asarray(c2w, np.float64)
     _check(depth, rgb, c2w, static)
-    keep = consistent_mask(depth, c2w, intrinsics, cfg, static)
+    pairs = []
+    if tracks and len(depth) > 1:
+        pairs = list(neighbour_agreements(depth, c2w, intrinsics, cfg, static))
+        agree = np.zeros((len(depth), depth[0].size), np.int16)
+        for i, _, src, _ in pairs:
+            agree[i][src] += 1
+        keep = (depth > 0) & (agree.reshape(depth.shape) >= cfg.min_agree)
+    else:
+        keep = consistent_mask(depth, c2w, intrinsics, cfg, static)
     if static is not None:
         keep &= static
     if uncertainty is not None:
         keep &= uncertainty <= cfg.max_uncertainty
     n, h, w = depth.shape
-    rays = _rays(h, w, np.asarray(intrinsics, np.float64))
+    K = np.asarray(intrinsics, np.float64)
+    rays = _rays(h, w, K)
     pts, cols = [], []
     for i in range(n):
         m = keep[i]
@@ -202,11 +253,49 @@ def fuse_points(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
     points = np.concatenate(pts) if pts else np.zeros((0, 3), np.float32)
     colors = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
     if len(points) == 0:
-        return PointCloud(points.astype(np.float32), colors.astype(np.uint8))
+        empty = Tracks(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+        return PointCloud(points.astype(np.float32), colors.astype(np.uint8), empty if tracks else None)
     voxel = cfg.voxel_size or scene_depth(depth) / 200.0
-    points, colors = voxel_downsample(points, colors, voxel)
+    points, colors, inv = voxel_downsample(points, colors, voxel, return_inverse=True)
     ok = remove_outliers(points, cfg.outlier_neighbours, cfg.outlier_std)
-    return PointCloud(points[ok], colors[ok])
+    cloud = PointCloud(points[ok], colors[ok])
+    if tracks:
+        # Kept pixel (frame i, flat pixel p) -> its output point, or -1 (an outlier's voxel).
+        renumber = np.where(ok, np.cumsum(ok) - 1, -1)
+        owner = np.full(depth.size, -1, np.int64)
+        owner[np.flatnonzero(keep)] = renumber[inv]
+        cloud.tracks = _observations(cloud.points, owner, keep, pairs, c2w, K, (h, w))
+    return cloud
+
+
+def _observations(points: np.ndarray, owner: np.ndarray, keep: np.ndarray, pairs, c2w: np.ndarray,
+                  K: np.ndarray, size: tuple[int, int]) -> Tracks:
+    """Tracks of the fused points: every kept pixel observes its point, and every pixel a
+    kept pixel agreed with observes the same point; per (point, frame) the pixel nearest
+    the point's projection stays."""
+    h, w = size
+    hw = h * w
+    src_frame, src_pix = np.divmod(np.flatnonzero(keep), hw)
+    pt, fr, px = [owner[src_frame * hw + src_pix]], [src_frame], [src_pix]
+    for i, j, src, dst in pairs:
+        pt.append(owner[i * hw + src])
+        fr.append(np.full(len(src), j, np.int64))
+        px.append(dst)
+    pt, fr, px = np.concatenate(pt), np.concatenate(fr), np.concatenate(px)
+    good = pt >= 0
+    pt, fr, px = pt[good], fr[good], px[good]
+    uv = np.stack([px % w, px // w], 1).astype(np.float32)
+    w2c = np.linalg.inv(c2w)
+    q = np.einsum("kab,kb->ka", w2c[fr, :3, :3], points[pt].astype(np.float64)) + w2c[fr, :3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = np.stack([K[0] * q[:, 0] / q[:, 2] + K[2], K[1] * q[:, 1] / q[:, 2] + K[3]], 1)
+    err = np.where(q[:, 2] > 0, np.linalg.norm(proj - uv, axis=1), np.inf)
+    order = np.lexsort((err, fr, pt))
+    pt, fr, uv, err = pt[order], fr[order], uv[order], err[order]
+    first = np.ones(len(pt), bool)
+    first[1:] = (pt[1:] != pt[:-1]) | (fr[1:] != fr[:-1])
+    first &= np.isfinite(err)
+    return Tracks(pt[first], fr[first], uv[first])
 
 
 def _open3d():

@@ -43,10 +43,11 @@ from wildpose.io.outputs import OutputFolder
 from wildpose.pipeline import PoseConfig, run_pose
 from wildpose.runtime import progress_bar
 
+from .colmap import DEFAULT_COLMAP_POINTS, write_colmap
 from .cvd import CVDConfig, _windows, align_prior_scale, optimize_depth, scale_intrinsics
 from .export import (
     openexr,
-    write_colmap_text,
+    preview_fps,
     write_depth_exr,
     write_depth_npz,
     write_depth_png,
@@ -56,6 +57,7 @@ from .export import (
     write_transforms_json,
 )
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
+from .upsample import DEPTH_RESOLUTIONS, DepthResampler
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +66,7 @@ __all__ = ["DepthStageConfig", "VideoDepthConfig", "run_depth", "run_video_depth
 
 # Everything the depth stage adds to a pose folder (files and folders).
 DEPTH_OUTPUTS = ("depth.npz", "depth", "points.ply", "mesh.ply", "mesh.obj", "mesh.glb",
-                 "sparse", "images", "transforms.json", "depth_exr", "preview.mp4",
+                 "sparse", "images", "transforms.json", "nerfstudio_depth", "depth_exr", "preview.mp4",
                  "depth_run.json")
 _EXPORTS = ("colmap", "nerfstudio", "exr")
 _MESH_FORMATS = ("ply", "obj", "glb")
@@ -79,9 +81,15 @@ class DepthStageConfig:
         fusion: point cloud and mesh (:class:`~videodepth.fusion.FusionConfig`).
         mesh: fuse a TSDF mesh (needs Open3D).
         mesh_formats: any of ``ply``, ``obj``, ``glb``.
-        exports: any of ``colmap`` (``sparse/0`` + ``images/``), ``nerfstudio``
-            (``transforms.json`` + ``images/``), ``exr`` (``depth_exr/``, float32 depth;
-            needs the ``OpenEXR`` package).
+        exports: any of ``colmap`` (``sparse/0`` binary and text, with tracks, +
+            ``images/``), ``nerfstudio`` (``transforms.json`` + ``images/``, with depth at
+            the images' resolution), ``exr`` (``depth_exr/``, float32 depth; needs the
+            ``OpenEXR`` package).
+        resolution: resolution of ``depth.npz`` and the depth images
+            (:mod:`videodepth.upsample`): ``half`` (the optimiser's, half the working
+            one), ``working`` or ``input``; fusion always uses the optimiser's maps.
+        colmap_points: the COLMAP model keeps at most this many of the fused points, those
+            seen by the most frames first.
         preview: write ``preview.mp4``.
         static_threshold: a pixel is static where the pose stage's static probability
             (upsampled) exceeds this.
@@ -105,6 +113,8 @@ class DepthStageConfig:
     static_threshold: float = 0.5
     every: int = 1
     save_init: bool = False
+    resolution: str = "half"
+    colmap_points: int = DEFAULT_COLMAP_POINTS
 
     def __post_init__(self) -> None:
         if int(self.every) != self.every or self.every < 1:
@@ -114,6 +124,10 @@ class DepthStageConfig:
             raise InputError(f"unknown export(s) {bad}; choose from {list(_EXPORTS)}")
         if "exr" in self.exports:
             openexr()  # a missing package is reported before any work, not at the end
+        if self.resolution not in DEPTH_RESOLUTIONS:
+            raise InputError(f"unknown depth resolution {self.resolution!r}; choose from {list(DEPTH_RESOLUTIONS)}")
+        if int(self.colmap_points) != self.colmap_points or self.colmap_points < 1:
+            raise InputError(f"colmap_points (--colmap-points) must be a positive integer, got {self.colmap_points}")
         bad = [m for m in self.mesh_formats if m not in _MESH_FORMATS]
         if bad:
             raise InputError(f"unknown mesh format(s) {bad}; choose from {list(_MESH_FORMATS)}")
@@ -361,19 +375,22 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     static = np.stack([cv2.resize(p, (wd, hd), interpolation=cv2.INTER_LINEAR)
                        for p in static_prob]) > cfg.static_threshold
     names = [f"{int(f):06d}" for f in frame_indices]
+    out = DepthResampler(pre, (hd, wd), Kd, cfg.resolution)
+    depth_out = np.stack([out.depth(d) for d in depth])
 
     t1 = time.perf_counter()
     tmp = Path(tempfile.mkdtemp(prefix=".depth-partial-", dir=folder))
     summary: dict = {}
     try:
         with progress_bar(progress, 4, "fusion and export") as bar:
-            write_depth_npz(tmp / "depth.npz", depth, unc, frame_indices, Kd,
-                            res.init_depth if cfg.save_init else None)
-            over = sum(write_depth_png(tmp / "depth" / f"{nm}.png", d) for nm, d in zip(names, depth))
+            init_out = np.stack([out.depth(d) for d in res.init_depth]) if cfg.save_init else None
+            write_depth_npz(tmp / "depth.npz", depth_out, np.stack([out.smooth(u) for u in unc]),
+                            frame_indices, out.intrinsics, init_out)
+            over = sum(write_depth_png(tmp / "depth" / f"{nm}.png", d) for nm, d in zip(names, depth_out))
             if over:
                 log.warning("%d depth pixels lie beyond the 16-bit PNGs' range (65535 / 5000 = "
                             "13.1 m) and are 0 there; depth.npz holds them", over)
-            cloud = fuse_points(depth, small, c2w, Kd, static, unc, cfg.fusion)
+            cloud = fuse_points(depth, small, c2w, Kd, static, unc, cfg.fusion, tracks="colmap" in cfg.exports)
             write_ply_points(tmp / "points.ply", cloud)
             bar.update()
             n_tri = 0
@@ -390,22 +407,29 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                             raise OSError(f"OpenCV could not write {p}")
             size = tuple(int(s) for s in pose.image_size)
             if "colmap" in cfg.exports:
-                write_colmap_text(tmp / "sparse" / "0", c2w, pose.intrinsics, size,
-                                  [f"{nm}.jpg" for nm in names], cloud)
+                write_colmap(tmp / "sparse" / "0", c2w, pose.intrinsics, size, [f"{nm}.jpg" for nm in names],
+                             cloud, depth_size=(hd, wd), max_points=cfg.colmap_points)
             if "exr" in cfg.exports:
-                for nm, d in zip(names, depth):
+                for nm, d in zip(names, depth_out):
                     write_depth_exr(tmp / "depth_exr" / f"{nm}.exr", d)
             if "nerfstudio" in cfg.exports:
+                sub = "depth"  # nerfstudio wants depth of the images' (working) size
+                if out.size != size:
+                    sub, ns = "nerfstudio_depth", DepthResampler(pre, (hd, wd), Kd, "working")
+                    for nm, d in zip(names, depth):
+                        write_depth_png(tmp / sub / f"{nm}.png", ns.depth(d))
                 write_transforms_json(tmp / "transforms.json", c2w, pose.intrinsics, size,
                                       [f"images/{nm}.jpg" for nm in names],
-                                      [f"depth/{nm}.png" for nm in names])
+                                      [f"{sub}/{nm}.png" for nm in names])
             bar.update()
             if cfg.preview:
-                write_preview_video(tmp / "preview.mp4", small, depth, ~static)
+                write_preview_video(tmp / "preview.mp4", small, depth, ~static,
+                                    fps=preview_fps(pose.timestamps[sel]))
             bar.update()
         summary = {
             "frames": n, "every": cfg.every, "pose_frames": len(pose.frame_indices),
-            "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
+            "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(), "depth_resolution": cfg.resolution,
+            "output_depth_size": list(out.size), "intrinsics_output": out.intrinsics.tolist(),
             "init": "depth prior" if depth_prior is not None else "BA keyframe disparity",
             "depth_prior": None if depth_prior is None else str(depth_prior),
             "prior_scale_to_poses": prior_scale, "points": len(cloud), "mesh_triangles": n_tri,
