@@ -40,6 +40,7 @@ from wildpose.io.atomic import atomic_path, atomic_write_text
 from wildpose.io.config import config_from_mapping
 from wildpose.io.frames import FrameSource
 from wildpose.io.outputs import OutputFolder
+from wildpose.io.report import write_report
 from wildpose.pipeline import PoseConfig, run_pose
 from wildpose.runtime import progress_bar
 
@@ -440,6 +441,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
             "config": asdict(cfg),
         }
         atomic_write_text(tmp / "depth_run.json", json.dumps(summary, indent=2, default=str))
+        write_report(folder, depth_dir=tmp)
         _move_into(tmp, folder)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -30,6 +30,7 @@ from .atomic import UMASK, atomic_open
 from .diskmaps import DiskMaps
 from .intrinsics import Calibration, resize_intrinsics
 from .preprocess import Preprocessor
+from .report import write_report
 
 __all__ = ["OutputFolder", "PoseResult", "write_pose_outputs", "read_pose_outputs",
            "pose_preprocessor", "write_tum", "read_tum", "save_npz", "save_png", "save_json", "plot_trajectory"]
@@ -397,6 +398,7 @@ def write_pose_outputs(folder: str | Path, result: PoseResult) -> None:
     plot_trajectory(folder / "trajectory.png", r.c2w, keyframe_mask=mask_kf,
                     unit="m" if metric else "arbitrary scale")
     save_json(folder / "run.json", r.run_info)
+    write_report(folder)
 
 
 def read_pose_outputs(folder: str | Path) -> PoseResult:
