@@ -225,9 +225,14 @@ def write_transforms_json(path: str | Path, c2w: np.ndarray, intrinsics, size: t
     atomic_write_text(path, json.dumps(doc, indent=2))
 
 
-def preview_fps(timestamps, default: float = 10.0) -> float:
-    """Frame rate that plays frames of these ``[N]`` timestamps (seconds) in real time:
-    1 / the median step, within 1..120; ``default`` without two increasing timestamps."""
+def preview_fps(timestamps, run_info: dict | None = None, default: float = 10.0) -> float:
+    """Frame rate that plays frames of these ``[N]`` timestamps in real time: 1 / the median
+    step, within 1..120. ``default`` without two increasing timestamps, or when ``run_info``
+    (run.json) says they are not seconds (image folders without a frame rate, arrays: their
+    timestamps count frames)."""
+    spec = (run_info or {}).get("input", {})
+    if run_info is not None and spec.get("kind") not in ("video", "tum") and not spec.get("fps"):
+        return default
     dt = np.diff(np.asarray(timestamps, np.float64))
     dt = dt[np.isfinite(dt) & (dt > 0)]
     return float(np.clip(1.0 / np.median(dt), 1.0, 120.0)) if dt.size else default

@@ -425,7 +425,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
             bar.update()
             if cfg.preview:
                 write_preview_video(tmp / "preview.mp4", small, depth, ~static,
-                                    fps=preview_fps(pose.timestamps[sel]))
+                                    fps=preview_fps(pose.timestamps[sel], pose.run_info))
             bar.update()
         summary = {
             "frames": n, "every": cfg.every, "pose_frames": len(pose.frame_indices),

@@ -7,7 +7,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-__all__ = ["wp_pose", "wp_depth", "wp_eval", "wp_synth", "wp_train"]
+__all__ = ["wp_pose", "wp_depth", "wp_eval", "wp_synth", "wp_train", "wp_view"]
 
 
 def _launch(prog: str, module: str) -> int:
@@ -37,3 +37,7 @@ def wp_synth() -> int:
 
 def wp_train() -> int:
     return _launch("wp-train", "wildpose.cli.train")
+
+
+def wp_view() -> int:
+    return _launch("wp-view", "wpview.cli")

@@ -37,16 +37,17 @@ def colorize_depth(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 def depth_legend(lo: float, hi: float, width: int, height: int = 28, unit: str = "") -> np.ndarray:
     """``[height, width, 3]`` uint8 RGB colour bar from depth ``lo`` (left) to ``hi`` (right),
-    with five depth labels, on black."""
+    with two to five depth labels, on black."""
     width = max(int(width), 40)
     img = np.zeros((height, width, 3), np.uint8)
     bar_h = max(height // 3, 4)
     inv = np.linspace(1.0 / lo, 1.0 / hi, width)
     img[:bar_h] = colorize_depth(1.0 / inv[None, :], lo, hi)
     font, scale = cv2.FONT_HERSHEY_SIMPLEX, max(0.3, (height - bar_h) / 40)
-    for k, t in enumerate(np.linspace(0, 1, 5)):
+    labels = int(np.clip(width // 80, 2, 5))
+    for k, t in enumerate(np.linspace(0, 1, labels)):
         d = 1.0 / (1.0 / lo + t * (1.0 / hi - 1.0 / lo))
-        text = f"{d:.3g}{unit if k == 4 else ''}"
+        text = f"{d:.3g}{unit if k == labels - 1 else ''}"
         (tw, th), _ = cv2.getTextSize(text, font, scale, 1)
         x = int(np.clip(t * (width - 1) - tw / 2, 0, width - tw))
         cv2.putText(img, text, (x, min(height - 2, bar_h + th + 3)), font, scale, (255, 255, 255), 1,
