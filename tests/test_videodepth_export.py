@@ -141,7 +141,7 @@ def test_colmap_model_reads_back_with_the_same_poses(tmp_path, clip):
     assert len(rec.images) == len(c2w) and len(rec.points3D) == 20
     cam = rec.cameras[1]
     assert cam.model.name == "PINHOLE" and (cam.width, cam.height) == (135, 90)
-    assert np.allclose(cam.params, K)
+    assert np.allclose(cam.params, K + [0, 0, 0.5, 0.5])  # COLMAP: pixel centres at +0.5
     for image in rec.images.values():
         pose = image.cam_from_world()
         w2c = np.vstack([pose.matrix(), [0, 0, 0, 1]])
@@ -155,6 +155,7 @@ def test_transforms_json_is_opengl_camera_to_world(tmp_path, clip):
                           [f"images/{i}.jpg" for i in range(len(c2w))])
     doc = json.loads((tmp_path / "transforms.json").read_text())
     assert (doc["w"], doc["h"], doc["fl_x"]) == (135, 90, K[0])
+    assert (doc["cx"], doc["cy"]) == (K[2] + 0.5, K[3] + 0.5)  # nerfstudio: pixel centres at +0.5
     m = np.array(doc["frames"][2]["transform_matrix"])
     assert np.allclose(m, opencv_to_opengl(c2w[2]))
     # OpenGL cameras look down -z: the OpenCV forward axis is minus the third column.
@@ -174,4 +175,4 @@ def test_preview_video_reads_back(tmp_path):
             break
         shapes.append(img.shape)
     cap.release()
-    assert shapes == [(40, 192, 3)] * 6
+    assert shapes == [(40 + 20, 192, 3)] * 6  # the panels over the depth legend

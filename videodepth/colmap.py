@@ -25,9 +25,10 @@ from wildpose.io.atomic import atomic_open, atomic_write_text
 from .fusion import PointCloud
 
 __all__ = ["ColmapModel", "colmap_model", "write_colmap_binary", "write_colmap_text", "write_colmap",
-           "DEFAULT_COLMAP_POINTS"]
+           "DEFAULT_COLMAP_POINTS", "MIN_TRACK_LENGTH"]
 
 DEFAULT_COLMAP_POINTS = 300_000
+MIN_TRACK_LENGTH = 2
 _PINHOLE = 1  # COLMAP's model id
 _HALF_PIXEL = 0.5
 
@@ -81,7 +82,9 @@ def colmap_model(c2w: np.ndarray, intrinsics, size: tuple[int, int], image_names
             ``depth_size``) become the images' 2-D points. None: no points.
         depth_size: ``(h, w)`` of the maps the tracks' pixels refer to; None = ``size``.
         max_points: keep at most this many points, those seen by the most images first
-            (ties drawn with ``seed``); None = all.
+            (ties drawn with ``seed``; without tracks a random subset); None = all. With
+            tracks, points seen by fewer than ``MIN_TRACK_LENGTH`` images are left out, as
+            COLMAP's own models hold none: one view does not fix a point.
     """
     c2w = np.asarray(c2w, np.float64)
     if c2w.ndim != 3 or c2w.shape[1:] != (4, 4) or len(image_names) != len(c2w):
@@ -105,15 +108,19 @@ def colmap_model(c2w: np.ndarray, intrinsics, size: tuple[int, int], image_names
             hd, wd = depth_size or size
             obs_point, obs_image = tr.point, tr.frame
             obs_xy = (tr.uv.astype(np.float64) + _HALF_PIXEL) * [w / wd, h / hd]
-        if max_points is not None and len(xyz) > max_points:
             seen = np.bincount(obs_point, minlength=len(xyz))
+            cap = len(xyz) if max_points is None else max_points
             tie = np.random.default_rng(seed).random(len(xyz))
-            chosen = np.sort(np.lexsort((tie, -seen))[:max_points])
+            chosen = np.lexsort((tie, -seen))[:cap]
+            chosen = np.sort(chosen[seen[chosen] >= MIN_TRACK_LENGTH])
             new_id = np.full(len(xyz), -1, np.int64)
             new_id[chosen] = np.arange(len(chosen))
             xyz, rgb = xyz[chosen], rgb[chosen]
             keep = new_id[obs_point] >= 0
             obs_point, obs_image, obs_xy = new_id[obs_point[keep]], obs_image[keep], obs_xy[keep]
+        elif max_points is not None and len(xyz) > max_points:
+            chosen = np.sort(np.random.default_rng(seed).choice(len(xyz), max_points, replace=False))
+            xyz, rgb = xyz[chosen], rgb[chosen]
     order = np.argsort(obs_image, kind="stable")
     obs_point, obs_image, obs_xy = obs_point[order], obs_image[order], obs_xy[order]
     error = _reprojection_error(camera, w2c, xyz, obs_point, obs_image, obs_xy)

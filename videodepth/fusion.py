@@ -125,8 +125,9 @@ def neighbour_agreements(depth: np.ndarray, c2w: np.ndarray, intrinsics, config:
     static, when ``static`` is given).
 
     Yields:
-        ``(i, j, src, dst)``: flat pixel indices (``v * w + u``) in frame ``i`` (unique) and
-        the pixels of frame ``j`` they agree with, ``[P]`` int64 each.
+        ``(i, j, src, dst, uv)``: flat pixel indices (``v * w + u``) in frame ``i`` (unique),
+        the pixels of frame ``j`` they agree with, ``[P]`` int64 each, and where exactly in
+        ``j`` they project, ``[P, 2]`` float32 (x, y).
     """
     cfg = config or FusionConfig()
     n, h, w = depth.shape
@@ -144,15 +145,16 @@ def neighbour_agreements(depth: np.ndarray, c2w: np.ndarray, intrinsics, config:
             q = pts @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
             z = q[..., 2]
             with np.errstate(divide="ignore", invalid="ignore"):
-                u = np.rint(K[0] * q[..., 0] / z + K[2])
-                v = np.rint(K[1] * q[..., 1] / z + K[3])
+                uf, vf = K[0] * q[..., 0] / z + K[2], K[1] * q[..., 1] / z + K[3]
+            u, v = np.rint(uf), np.rint(vf)
             inside = valid[i] & (z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
             ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
             dj = depth[j][vi, ui]
             ok = (dj > 0) & (np.abs(z[inside] - dj) < cfg.rel_tol * dj)
             if static is not None:
                 ok &= static[j][vi, ui]
-            yield i, j, np.flatnonzero(inside)[ok], vi[ok] * w + ui[ok]
+            sel = np.flatnonzero(inside)[ok]
+            yield i, j, sel, vi[ok] * w + ui[ok], np.stack([uf.reshape(-1)[sel], vf.reshape(-1)[sel]], 1)
 
 
 def consistent_mask(depth: np.ndarray, c2w: np.ndarray, intrinsics, config: FusionConfig | None = None,
@@ -175,7 +177,7 @@ def consistent_mask(depth: np.ndarray, c2w: np.ndarray, intrinsics, config: Fusi
     if n == 1:
         return valid.copy()
     agree = np.zeros((n, depth[0].size), np.int16)
-    for i, _, src, _ in neighbour_agreements(depth, c2w, intrinsics, cfg, static):
+    for i, _, src, _, _ in neighbour_agreements(depth, c2w, intrinsics, cfg, static):
         agree[i][src] += 1  # src is unique per (i, j)
     return valid & (agree.reshape(depth.shape) >= cfg.min_agree)
 
@@ -232,7 +234,7 @@ def fuse_points(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
     if tracks and len(depth) > 1:
         pairs = list(neighbour_agreements(depth, c2w, intrinsics, cfg, static))
         agree = np.zeros((len(depth), depth[0].size), np.int16)
-        for i, _, src, _ in pairs:
+        for i, _, src, _, _ in pairs:
             agree[i][src] += 1
         keep = (depth > 0) & (agree.reshape(depth.shape) >= cfg.min_agree)
     else:
@@ -270,21 +272,22 @@ def fuse_points(depth: np.ndarray, rgb: np.ndarray, c2w: np.ndarray, intrinsics,
 
 def _observations(points: np.ndarray, owner: np.ndarray, keep: np.ndarray, pairs, c2w: np.ndarray,
                   K: np.ndarray, size: tuple[int, int]) -> Tracks:
-    """Tracks of the fused points: every kept pixel observes its point, and every pixel a
-    kept pixel agreed with observes the same point; per (point, frame) the pixel nearest
-    the point's projection stays."""
+    """Tracks of the fused points: every kept pixel observes its point (at the pixel's
+    centre), and so does every pixel a kept pixel agreed with (where the kept pixel
+    projects into it); per (point, frame) the observation nearest the point's projection
+    stays."""
     h, w = size
     hw = h * w
     src_frame, src_pix = np.divmod(np.flatnonzero(keep), hw)
-    pt, fr, px = [owner[src_frame * hw + src_pix]], [src_frame], [src_pix]
-    for i, j, src, dst in pairs:
+    pt, fr = [owner[src_frame * hw + src_pix]], [src_frame]
+    uv = [np.stack([src_pix % w, src_pix // w], 1).astype(np.float32)]
+    for i, j, src, _, at in pairs:
         pt.append(owner[i * hw + src])
         fr.append(np.full(len(src), j, np.int64))
-        px.append(dst)
-    pt, fr, px = np.concatenate(pt), np.concatenate(fr), np.concatenate(px)
+        uv.append(at.astype(np.float32))
+    pt, fr, uv = np.concatenate(pt), np.concatenate(fr), np.concatenate(uv)
     good = pt >= 0
-    pt, fr, px = pt[good], fr[good], px[good]
-    uv = np.stack([px % w, px // w], 1).astype(np.float32)
+    pt, fr, uv = pt[good], fr[good], uv[good]
     w2c = np.linalg.inv(c2w)
     q = np.einsum("kab,kb->ka", w2c[fr, :3, :3], points[pt].astype(np.float64)) + w2c[fr, :3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
