@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from wildpose.cli.common import HelpFormatter, positive_int, run_command
+from wildpose.cli.common import HelpFormatter, non_negative_int, positive_int, run_command
 from wildpose.errors import MissingPackageError, WildPoseError
 
-__all__ = ["main", "build_parser", "viser_module"]
+__all__ = ["main", "build_parser", "viser_module", "start"]
 
 DEFAULT_PORT = 8080
 
@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = argparse.ArgumentParser(prog="wp-view", description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("out_dir", metavar="OUT_DIR", help="a wp-pose or wp-depth output folder")
-    ap.add_argument("--port", type=positive_int, default=DEFAULT_PORT, help="port to serve on")
+    ap.add_argument("--port", type=non_negative_int, default=DEFAULT_PORT, help="port to serve on (0: any free port)")
     ap.add_argument("--host", default="127.0.0.1",
                     help="address to listen on (0.0.0.0: every interface, reachable from other machines)")
     ap.add_argument("--gt", metavar="TRAJ.tum",
@@ -48,7 +48,10 @@ def main(argv=None) -> int:
     return run_command("wp-view", lambda: _run(args), errors=(WildPoseError, OSError, ImportError))
 
 
-def _run(args) -> int:
+def start(args):
+    """Load the folder and start serving it (in background threads); returns
+    ``(server, data, handles)``: the ``viser.ViserServer``, the
+    :class:`~wpview.data.ViewData` and the GUI handles of :func:`~wpview.server.build_scene`."""
     viser = viser_module()
     from .config import ViewerConfig
     from .data import load_view
@@ -59,6 +62,11 @@ def _run(args) -> int:
     server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
     handles = build_scene(server, data, cfg)
     _initial_camera(server, data, handles["radius"])
+    return server, data, handles
+
+
+def _run(args) -> int:
+    server, data, _ = start(args)
     host = "localhost" if args.host in ("0.0.0.0", "127.0.0.1", "::") else args.host
     print(f"wp-view: {args.out_dir}: {len(data.c2w)} frames, {len(data.points)} points; "
           f"open http://{host}:{server.get_port()} (Ctrl-C stops)", flush=True)

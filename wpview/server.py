@@ -14,6 +14,7 @@ import time
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from wildpose.io.colormap import colorize_depth, depth_legend, depth_range
@@ -42,6 +43,16 @@ def _scene_radius(data: ViewData) -> float:
     r = float(np.median(np.linalg.norm(ref - np.median(ref, 0), axis=1)))
     path = float(np.linalg.norm(centres.max(0) - centres.min(0)))
     return max(r, path, 1e-6)
+
+
+def _point_size(points: np.ndarray, radius: float) -> float:
+    """Points about as large as their spacing (the median nearest-neighbour distance of a
+    sample), so a surface looks closed."""
+    if len(points) < 2:
+        return 0.004 * radius
+    sample = points[np.random.default_rng(0).choice(len(points), min(len(points), 5000), replace=False)]
+    dist, _ = cKDTree(points).query(sample, k=2)
+    return float(np.clip(1.5 * np.median(dist[:, 1]), 1e-4 * radius, 0.02 * radius))
 
 
 def frame_panel(data: ViewData, k: int, lo: float, hi: float) -> np.ndarray:
@@ -104,7 +115,7 @@ def build_scene(server, data: ViewData, config: ViewerConfig | None = None) -> d
                                               thickness=3, thickness_units="screen",
                                               image=None if data.frames is None else data.frames[0],
                                               format="jpeg", wxyz=_wxyz(data.c2w[0]), position=centres[0])
-    point_size = 0.004 * radius
+    point_size = _point_size(data.points, radius)
     cloud = server.scene.add_point_cloud("/points", data.points, data.colors, point_size=point_size,
                                          point_shape="square", point_shading="flat")
     frame_cloud = server.scene.add_point_cloud("/frame_depth", np.zeros((1, 3), np.float32),

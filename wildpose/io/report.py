@@ -88,7 +88,7 @@ def _frame_chart(moving: np.ndarray, keyframes: np.ndarray, blur: list[tuple[int
     step = (w - 2 * pad) / max(n, 1)
     y0, top = h - pad, 10
     scale = y0 - top
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" '
+    parts = [f'<svg width="{w}" height="{h}" '
              f'viewBox="0 0 {w} {h}" role="img">']
     for a, b in blur:
         parts.append(f'<rect x="{pad + a * step:.1f}" y="{top}" width="{(b - a + 1) * step:.1f}" '
