@@ -173,7 +173,7 @@ def test_pose_outputs_round_trip(tmp_path, masks_as):
         write_pose_outputs(tmp, result)
     out = tmp_path / "out"
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["edges.npz", "keyframes.npz", "masks", "poses.npz", "run.json",
+    assert names == ["edges.npz", "keyframes.npz", "masks", "poses.npz", "report.html", "run.json",
                      "static_prob.npz", "trajectory.png", "trajectory.tum"]
     assert sorted(p.name for p in (out / "masks").iterdir()) == [
         f"dynamic_{i:06d}.png" for i in result.frame_indices]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from wildpose import __version__
 from wildpose.cli.common import HelpFormatter, non_negative_int, positive_int, run_command
 from wildpose.errors import MissingPackageError, WildPoseError
 
@@ -24,6 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = argparse.ArgumentParser(prog="wp-view", description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("out_dir", metavar="OUT_DIR", help="a wp-pose or wp-depth output folder")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument("--port", type=non_negative_int, default=DEFAULT_PORT, help="port to serve on (0: any free port)")
     ap.add_argument("--host", default="127.0.0.1",
                     help="address to listen on (0.0.0.0: every interface, reachable from other machines)")
