@@ -158,15 +158,14 @@ def write_colmap_text(folder: str | Path, c2w: np.ndarray, intrinsics, size: tup
         qk, tk = m.qvec[k], m.tvec[k]
         lines.append(f"{k + 1} " + " ".join(f"{v:.12g}" for v in (*qk, *tk)) + f" 1 {name}")
         a, b = starts[k], starts[k + 1]
-        lines.append(" ".join(f"{x:.3f} {y:.3f} {p}" for (x, y), p in
-                              zip(m.obs_xy[a:b].tolist(), (m.obs_point[a:b] + 1).tolist())))
+        rows = np.concatenate([m.obs_xy[a:b], m.obs_point[a:b, None] + 1.0], 1)
+        lines.append(" ".join(["%.3f %.3f %d"] * (b - a)) % tuple(rows.ravel().tolist()))
     atomic_write_text(folder / "images.txt", "\n".join(lines) + "\n")
     order, _, offsets = m.tracks()
-    img_ids, pt2d = (m.obs_image[order] + 1).tolist(), idx2d[order].tolist()
+    pairs = np.stack([m.obs_image[order] + 1, idx2d[order]], 1).ravel().astype(str).tolist()
     rows = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
     for k, (p, c, e) in enumerate(zip(m.xyz.tolist(), m.rgb.tolist(), m.error.tolist())):
-        a, b = offsets[k], offsets[k + 1]
-        track = " ".join(f"{i} {j}" for i, j in zip(img_ids[a:b], pt2d[a:b]))
+        track = " ".join(pairs[2 * offsets[k]:2 * offsets[k + 1]])
         rows.append(f"{k + 1} {p[0]:.7g} {p[1]:.7g} {p[2]:.7g} {c[0]} {c[1]} {c[2]} {e:.4g} {track}".rstrip())
     atomic_write_text(folder / "points3D.txt", "\n".join(rows) + "\n")
 

@@ -289,16 +289,24 @@ def _observations(points: np.ndarray, owner: np.ndarray, keep: np.ndarray, pairs
     good = pt >= 0
     pt, fr, uv = pt[good], fr[good], uv[good]
     w2c = np.linalg.inv(c2w)
-    q = np.einsum("kab,kb->ka", w2c[fr, :3, :3], points[pt].astype(np.float64)) + w2c[fr, :3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        proj = np.stack([K[0] * q[:, 0] / q[:, 2] + K[2], K[1] * q[:, 1] / q[:, 2] + K[3]], 1)
-    err = np.where(q[:, 2] > 0, np.linalg.norm(proj - uv, axis=1), np.inf)
-    order = np.lexsort((err, fr, pt))
-    pt, fr, uv, err = pt[order], fr[order], uv[order], err[order]
-    first = np.ones(len(pt), bool)
-    first[1:] = (pt[1:] != pt[:-1]) | (fr[1:] != fr[:-1])
+    err = np.empty(len(pt))
+    by_frame = np.argsort(fr, kind="stable")
+    bounds = np.searchsorted(fr[by_frame], np.arange(len(c2w) + 1))
+    for f in range(len(c2w)):
+        sel = by_frame[bounds[f]:bounds[f + 1]]
+        q = points[pt[sel]].astype(np.float64) @ w2c[f, :3, :3].T + w2c[f, :3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            du = K[0] * q[:, 0] / q[:, 2] + K[2] - uv[sel, 0]
+            dv = K[1] * q[:, 1] / q[:, 2] + K[3] - uv[sel, 1]
+        err[sel] = np.where(q[:, 2] > 0, np.hypot(du, dv), np.inf)
+    key = pt * len(c2w) + fr
+    order = np.lexsort((err, key))
+    key, err = key[order], err[order]
+    first = np.ones(len(key), bool)
+    first[1:] = key[1:] != key[:-1]
     first &= np.isfinite(err)
-    return Tracks(pt[first], fr[first], uv[first])
+    keep = order[first]
+    return Tracks(pt[keep], fr[keep], uv[keep])
 
 
 def _open3d():
