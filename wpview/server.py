@@ -24,7 +24,7 @@ from .data import ViewData, backproject
 
 __all__ = ["build_scene", "frame_panel", "POINT_MODES"]
 
-POINT_MODES = ("fused cloud", "frame depth", "both")
+POINT_MODES = ("cloud", "frame depth", "both")
 _KEYFRAME = (240, 140, 20)
 _FRAME = (150, 150, 150)
 _CURRENT = (30, 170, 60)
@@ -130,8 +130,9 @@ def build_scene(server, data: ViewData, config: ViewerConfig | None = None) -> d
     slider = gui.add_slider("frame", min=0, max=max(n - 1, 1), step=1, initial_value=0, disabled=n < 2)
     play = gui.add_checkbox("play", False)
     fps = gui.add_number("frames/s", round(data.fps, 2), min=0.5, max=120.0, step=0.5)
-    mode = gui.add_dropdown("points", POINT_MODES, initial_value="fused cloud" if data.depth is None or
-                            len(data.points) else "frame depth")
+    mode = gui.add_dropdown("points", POINT_MODES, initial_value="cloud" if data.depth is None or
+                            len(data.points) else "frame depth", disabled=data.depth is None,
+                            hint="the cloud, the current frame's back-projected depth, or both")
     psize = gui.add_slider("point size", min=0.1, max=5.0, step=0.1, initial_value=1.0)
     panel = gui.add_image(frame_panel(data, 0, lo, hi), label="RGB | depth | motion mask", format="jpeg")
 
@@ -142,7 +143,7 @@ def build_scene(server, data: ViewData, config: ViewerConfig | None = None) -> d
             if data.frames is not None:
                 current.image = data.frames[k]
             panel.image = frame_panel(data, k, lo, hi)
-            if mode.value != "fused cloud":
+            if mode.value != "cloud":
                 _update_frame_cloud(k)
 
     def _update_frame_cloud(k: int) -> None:
@@ -169,7 +170,7 @@ def build_scene(server, data: ViewData, config: ViewerConfig | None = None) -> d
     @mode.on_update
     def _(_event) -> None:
         cloud.visible = mode.value != "frame depth"
-        frame_cloud.visible = mode.value != "fused cloud"
+        frame_cloud.visible = mode.value != "cloud"
         if frame_cloud.visible:
             _update_frame_cloud(int(slider.value))
 
@@ -184,7 +185,7 @@ def build_scene(server, data: ViewData, config: ViewerConfig | None = None) -> d
             time.sleep(1.0 / max(float(fps.value), 0.5))
 
     threading.Thread(target=playback, name="wp-view playback", daemon=True).start()
-    if mode.value != "fused cloud":
+    if mode.value != "cloud":
         cloud.visible, frame_cloud.visible = mode.value == "both", True
         _update_frame_cloud(0)
     return {"slider": slider, "play": play, "mode": mode, "panel": panel, "current": current, "cloud": cloud,
