@@ -233,3 +233,38 @@ def test_start_reports_a_missing_folder(tmp_path):
 
     with pytest.raises(MissingInputError):
         start(SimpleNamespace(out_dir=str(tmp_path / "nothing"), gt=None, max_points=10, host="127.0.0.1", port=0))
+
+
+def test_npz_array_maps_stored_members_and_reads_compressed_ones(tmp_path):
+    from wildpose.errors import InputError
+    from wildpose.io.npzmap import npz_array
+    from wildpose.io.outputs import save_npz
+
+    a = np.random.default_rng(0).random((5, 7, 3)).astype(np.float32)
+    np.savez(tmp_path / "plain.npz", x=a, y=np.arange(4))
+    np.savez_compressed(tmp_path / "packed.npz", x=a)
+    save_npz(tmp_path / "zip64.npz", x=a)  # the pose stage's writer (ZIP64 headers)
+    for name in ("plain", "zip64"):
+        m = npz_array(tmp_path / f"{name}.npz", "x")
+        assert isinstance(m, np.memmap) and np.array_equal(m, a)
+    assert np.array_equal(npz_array(tmp_path / "packed.npz", "x"), a)
+    assert np.array_equal(npz_array(tmp_path / "plain.npz", "y"), np.arange(4))
+    with pytest.raises(InputError, match="'z'"):
+        npz_array(tmp_path / "plain.npz", "z")
+
+
+def test_preview_has_the_input_frame_rate_and_a_legend(tmp_path):
+    from videodepth.export import preview_fps, write_preview_video
+
+    t = np.arange(10) / 25.0
+    assert preview_fps(t, {"input": {"kind": "video"}}) == pytest.approx(25.0)
+    assert preview_fps(np.arange(10.0), {"input": {"kind": "arrays"}}) == 10.0  # frame counts, not seconds
+    assert preview_fps(np.arange(10) / 12.0, {"input": {"kind": "images", "fps": 12.0}}) == pytest.approx(12.0)
+    depth = np.tile(np.linspace(1, 3, 64, dtype=np.float32), (40, 1))[None].repeat(3, 0)
+    write_preview_video(tmp_path / "p.mp4", np.zeros((3, 40, 64, 3), np.uint8), depth, fps=preview_fps(t))
+    cap = cv2.VideoCapture(str(tmp_path / "p.mp4"))
+    assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(25.0)
+    ok, img = cap.read()
+    cap.release()
+    legend = img[40:, 64:128].astype(int)  # under the depth panel: the colour bar
+    assert ok and img.shape[0] > 40 and legend[:3].std(axis=1).mean() > 20

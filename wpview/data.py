@@ -20,6 +20,7 @@ from eval.metrics.trajectory import align_trajectory, associate
 from videodepth.export import preview_fps
 from wildpose.errors import InputError, MissingInputError
 from wildpose.io.intrinsics import resize_intrinsics
+from wildpose.io.npzmap import npz_array
 from wildpose.io.outputs import LOWRES_FACTOR, pose_preprocessor, read_pose_outputs, read_tum
 
 from .config import ViewerConfig
@@ -173,10 +174,10 @@ def load_view(folder: str | Path, gt: str | Path | None = None, config: ViewerCo
     rng = np.random.default_rng(cfg.seed)
     depth, depth_pos, depth_K = None, np.zeros(0, np.int64), None
     if (folder / "depth.npz").is_file():
-        with np.load(folder / "depth.npz") as z:
-            depth, depth_K = z["depth"], z["intrinsics"]
-            pos = {int(f): k for k, f in enumerate(pose.frame_indices)}
-            depth_pos = np.array([pos[int(f)] for f in z["frame_indices"]], np.int64)
+        depth = npz_array(folder / "depth.npz", "depth")  # memory-mapped: frames are read as shown
+        depth_K = np.asarray(npz_array(folder / "depth.npz", "intrinsics"))
+        pos = {int(f): k for k, f in enumerate(pose.frame_indices)}
+        depth_pos = np.array([pos[int(f)] for f in npz_array(folder / "depth.npz", "frame_indices")], np.int64)
     if (folder / "points.ply").is_file():
         points, colors = read_ply_points(folder / "points.ply")
         kind = "fused point cloud (points.ply)"

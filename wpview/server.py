@@ -121,7 +121,11 @@ def build_scene(server, data: ViewData, config: ViewerConfig | None = None) -> d
     frame_cloud = server.scene.add_point_cloud("/frame_depth", np.zeros((1, 3), np.float32),
                                                np.zeros((1, 3), np.uint8), point_size=point_size,
                                                point_shape="square", point_shading="flat", visible=False)
-    lo, hi = depth_range(data.depth[:, ::4, ::4]) if data.depth is not None else (1.0, 2.0)
+    if data.depth is not None:
+        every = max(1, len(data.depth) // 16)  # a sample of frames sets the colour range
+        lo, hi = depth_range(np.asarray(data.depth[::every, ::4, ::4]))
+    else:
+        lo, hi = 1.0, 2.0
 
     gui = server.gui
     gui.add_markdown(f"**{n} frames**, {len(kf)} keyframes; points: {data.points_kind} "

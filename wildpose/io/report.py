@@ -19,6 +19,7 @@ import numpy as np
 
 from .atomic import atomic_write_text
 from .colormap import colorize_depth, depth_legend, depth_range
+from .npzmap import npz_array
 
 __all__ = ["write_report", "REPORT_NAME", "ReportStyle"]
 
@@ -149,18 +150,16 @@ def _summary(run: dict, depth_run: dict, n: int, n_kf: int) -> str:
 
 
 def _depth_section(depth_file: Path, style: type[ReportStyle]) -> str:
-    with np.load(depth_file) as z:
-        frames = z["frame_indices"]
-        picks = np.unique(np.linspace(0, len(frames) - 1, min(style.thumbnails, len(frames))).round().astype(int))
-        maps = z["depth"]
-        lo, hi = depth_range(maps[picks])
-        thumbs = []
-        for k in picks:
-            d = maps[k]
-            th = max(1, round(d.shape[0] * style.thumbnail_width / d.shape[1]))
-            small = cv2.resize(d, (style.thumbnail_width, th), interpolation=cv2.INTER_NEAREST)
-            thumbs.append(f"<figure>{_png(colorize_depth(small, lo, hi))}"
-                          f"<figcaption>frame {int(frames[k])}</figcaption></figure>")
+    frames, maps = npz_array(depth_file, "frame_indices"), npz_array(depth_file, "depth")
+    picks = np.unique(np.linspace(0, len(frames) - 1, min(style.thumbnails, len(frames))).round().astype(int))
+    lo, hi = depth_range(np.asarray(maps[picks]))
+    thumbs = []
+    for k in picks:
+        d = np.asarray(maps[k])
+        th = max(1, round(d.shape[0] * style.thumbnail_width / d.shape[1]))
+        small = cv2.resize(d, (style.thumbnail_width, th), interpolation=cv2.INTER_NEAREST)
+        thumbs.append(f"<figure>{_png(colorize_depth(small, lo, hi))}"
+                      f"<figcaption>frame {int(frames[k])}</figcaption></figure>")
     legend = depth_legend(lo, hi, 4 * style.thumbnail_width, height=36)
     return ("<h2>Depth</h2>" + "".join(thumbs) + f"<div>{_png(legend)}</div>"
             f'<p class="note">Colour: inverse depth, {lo:.3g} (red, near) to {hi:.3g} (blue, far), '
@@ -190,8 +189,8 @@ def write_report(folder: str | Path, depth_dir: str | Path | None = None,
     depth_run = _read_json(find("depth_run.json"))
     with np.load(folder / "poses.npz") as p:
         frame_indices, kf = p["frame_indices"], p["keyframe_indices"]
-    with np.load(folder / "static_prob.npz") as s:
-        moving = (s["static_prob"] < style.static_threshold).mean(axis=(1, 2))
+    static = npz_array(folder / "static_prob.npz", "static_prob")
+    moving = np.array([(frame < style.static_threshold).mean() for frame in static])
     pos = {int(f): k for k, f in enumerate(frame_indices)}
     blur = []
     for a, b in run.get("blurred_frames", []):
