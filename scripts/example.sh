@@ -13,3 +13,4 @@ wp-synth --motion handheld --dynamic 3 --coverage 0.25 --frames 40 --seed 7 --he
 wp-depth "$OUT/scene" --intrinsics "$OUT/scene/intrinsics.txt" --out "$OUT/result" \
   --mesh --export colmap,nerfstudio --overwrite
 python3 scripts/score_example.py "$OUT/scene" "$OUT/result"
+echo "See it: wp-view $OUT/result (pip install 'wildpose[view]'), or open $OUT/result/report.html"
