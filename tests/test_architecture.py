@@ -30,6 +30,7 @@ LAYERS = [
     ["wildpose.cli"],
     ["videodepth"],
     ["videodepth.cli"],
+    ["videodepth.batch"],  # runs wp-pose / wp-depth per video: above both commands
     ["eval"],
     ["eval.cli"],
 ]

@@ -20,6 +20,7 @@ from wildpose.errors import WildPoseError
 from wildpose.runtime import tune_allocator
 
 from .cvd_config import CVDConfig
+from .options import DEFAULT_COLMAP_POINTS, DEFAULT_DEPTH_RESOLUTION, DEPTH_RESOLUTIONS
 
 if TYPE_CHECKING:
     from .pipeline import DepthStageConfig
@@ -54,6 +55,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--window", type=positive_int, default=CVDConfig.window,
                     help="frames per optimisation window, more than the 16 that consecutive windows "
                          "share (bounds memory)")
+    ap.add_argument("--depth-resolution", choices=DEPTH_RESOLUTIONS, default=DEFAULT_DEPTH_RESOLUTION,
+                    help="resolution of depth.npz and depth/*.png: half (the optimiser's, half the working "
+                         "resolution), working, or input (the input frames' pixels); upsampled bilinearly, "
+                         f"nearest across depth edges (default: {DEFAULT_DEPTH_RESOLUTION})")
+    ap.add_argument("--colmap-points", type=positive_int, default=DEFAULT_COLMAP_POINTS, metavar="N",
+                    help="points of the COLMAP export at most, those seen by the most frames first "
+                         f"(default: {DEFAULT_COLMAP_POINTS})")
     ap.add_argument("--depth-every", type=positive_int, default=1, metavar="K",
                     help="depth for every K-th tracked frame only; the pose stage still tracks "
                          "all frames, which gives better poses than --stride K (default 1)")
@@ -71,7 +79,8 @@ def depth_config(args) -> DepthStageConfig:
                     window=args.window, device=args.device)
     return DepthStageConfig(cvd=cvd, mesh=args.mesh, mesh_formats=args.mesh_formats,
                             exports=args.export, preview=not args.no_preview,
-                            every=args.depth_every)
+                            every=args.depth_every, resolution=args.depth_resolution,
+                            colmap_points=args.colmap_points)
 
 
 def _example_scene():
