@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 
 from videodepth.colmap import colmap_model, write_colmap_binary, write_colmap_text
-from videodepth.cvd import scale_intrinsics
 from videodepth.fusion import fuse_points
+from wildpose.io.intrinsics import intrinsics_for_size
 from wildpose.synth import SceneConfig, generate
 
 
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     rgb = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in seq.rgb])
     static = np.stack([cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
                        for m in seq.dynamic_mask]) == 0
-    K = scale_intrinsics(seq.intrinsics, (H, W), (h, w))
+    K = intrinsics_for_size(seq.intrinsics, (H, W), (h, w))
     plain, t_plain = _timed(fuse_points, depth, rgb, seq.c2w, K, static=static)
     cloud, t_tracks = _timed(fuse_points, depth, rgb, seq.c2w, K, static=static, tracks=True)
     names = [f"{i:06d}.jpg" for i in range(n)]

@@ -10,11 +10,10 @@ from _example_run import SIZE, example_run
 
 from eval.metrics.trajectory import umeyama
 from videodepth.colmap import MIN_TRACK_LENGTH, write_colmap
-from videodepth.cvd import scale_intrinsics
 from videodepth.export import read_depth_png
 from videodepth.fusion import fuse_points
 from videodepth.upsample import DepthResampler
-from wildpose.io.intrinsics import Calibration
+from wildpose.io.intrinsics import Calibration, intrinsics_for_size
 from wildpose.io.preprocess import Preprocessor
 from wildpose.synth import SceneConfig, generate
 
@@ -45,7 +44,7 @@ def scene():
     rgb = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in seq.rgb])
     static = np.stack([cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
                        for m in seq.dynamic_mask]) == 0
-    K = scale_intrinsics(seq.intrinsics, (H, W), (h, w))
+    K = intrinsics_for_size(seq.intrinsics, (H, W), (h, w))
     c2w = _perturb(seq.c2w, 0.003, 0.05, 1)
     cloud = fuse_points(depth, rgb, c2w, K, static=static, tracks=True)
     return seq, c2w, cloud, (h, w)
@@ -126,7 +125,7 @@ def test_depth_resampler_keeps_edges_and_maps_through_the_working_crop():
     pre = Preprocessor(Calibration(np.array([120.0, 120.0, 74.5, 49.5])), SIZE, target_area=362 * 543)
     assert tuple(pre.crop) != (0, 0)
     h, w = pre.working_size[0] // 2, pre.working_size[1] // 2
-    K = scale_intrinsics(pre.intrinsics, pre.working_size, (h, w))
+    K = intrinsics_for_size(pre.intrinsics, pre.working_size, (h, w))
     ramp = np.tile(np.linspace(1.0, 1.5, w, dtype=np.float32), (h, 1))
     step = np.where(np.arange(w) < w // 2, 1.0, 3.0).astype(np.float32)[None].repeat(h, 0)
     for res, size in (("working", pre.working_size), ("input", SIZE)):

@@ -112,7 +112,7 @@ def test_view_data_of_wp_pose_alone_and_the_aligned_ground_truth(runs):
 
 def test_help_is_light_and_a_missing_viser_names_the_extra(monkeypatch, capsys):
     code = ("import sys; from videodepth.viewer.cli import build_parser; build_parser().format_help(); "
-            "print(sorted(m for m in ('viser', 'torch', 'cv2', 'eval', 'videodepth') if m in sys.modules))")
+            "print(sorted(m for m in ('viser', 'torch', 'cv2', 'eval', 'videodepth.pipeline') if m in sys.modules))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert res.stdout.strip() == "[]"
     from videodepth.viewer import cli
