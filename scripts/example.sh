@@ -6,10 +6,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ "${SKIP_SETUP:-0}" = 1 ] || bash scripts/setup.sh
+source scripts/venv.sh   # python3 and the wp-* commands come from the project virtualenv
 OUT=${OUT:-out/example}
 mkdir -p "$OUT"
 wp-synth --motion handheld --dynamic 3 --coverage 0.25 --frames 40 --seed 7 --height 240 --width 320 \
   --out "$OUT/scene" --overwrite
 wp-depth "$OUT/scene" --intrinsics "$OUT/scene/intrinsics.txt" --out "$OUT/result" \
   --mesh --export colmap,nerfstudio --overwrite
-python3 scripts/score_example.py "$OUT/scene" "$OUT/result"
+"$PY" scripts/score_example.py "$OUT/scene" "$OUT/result"
