@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs the project into its virtualenv: the active one ($VIRTUAL_ENV), or else .venv in
 # the repository root, made here with the system python3 (PYTHON=... picks another).
-# Order: Debian's libusb-1.0-0 when missing (open3d needs it at import), the CPU build of
+# Order: the Debian packages in DEBIAN_PACKAGES when missing, the CPU build of
 # torch (so that no requirement below pulls a CUDA build), then the package editable with
 # the extras in EXTRAS. Safe to run again: when pyproject.toml, this script and the
 # virtualenv are as they were at the last successful run, it returns without calling pip.
@@ -9,8 +9,10 @@
 # takes torch from PyTorch's CPU index (needed where PyPI's default build is the CUDA one).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The optional dependency groups of pyproject.toml to install (comma-separated).
+# What to install. To add an optional dependency group of pyproject.toml, add it to EXTRAS
+# (comma-separated), and the Debian packages it needs at run time to DEBIAN_PACKAGES.
 EXTRAS="dev,mesh,exr"
+DEBIAN_PACKAGES="libusb-1.0-0"   # open3d (mesh) needs libusb at import time
 TORCH="torch==2.13.0"
 
 source scripts/venv.sh
@@ -20,21 +22,25 @@ else
   echo "setup: using the project virtualenv $VENV"
 fi
 
-# open3d needs libusb at import time.
-if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then
-  if command -v apt-get >/dev/null; then
-    echo "setup: installing Debian's libusb-1.0-0"
-    (apt-get update -qq || true) && apt-get install -y -qq libusb-1.0-0 >/dev/null
-  fi
-fi
+# Debian packages: apt-get only for those not installed (none: no network).
+apt_install_missing() {  # package...
+  command -v dpkg-query >/dev/null && command -v apt-get >/dev/null || return 0
+  local missing=() p
+  for p in "$@"; do
+    [[ "$(dpkg-query -W -f='${Status}' "$p" 2>/dev/null)" == *"ok installed" ]] || missing+=("$p")
+  done
+  [ ${#missing[@]} -eq 0 ] && return 0
+  echo "setup: installing Debian's ${missing[*]}"
+  (apt-get update -qq || true) && apt-get install -y -qq "${missing[@]}" >/dev/null
+}
+# shellcheck disable=SC2086
+apt_install_missing $DEBIAN_PACKAGES
 
 if [ ! -x "$PY" ]; then
   base=${PYTHON:-python3}
   # Debian splits venv/ensurepip into python3-venv (python3.X-venv); add it only if missing.
-  if ! "$base" -c "import ensurepip, venv" 2>/dev/null && command -v apt-get >/dev/null; then
-    ver=$("$base" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
-    echo "setup: installing Debian's python$ver-venv"
-    (apt-get update -qq || true) && apt-get install -y -qq "python$ver-venv" >/dev/null
+  if ! "$base" -c "import ensurepip, venv" 2>/dev/null; then
+    apt_install_missing "python$("$base" -c 'import sys; print("%d.%d" % sys.version_info[:2])')-venv"
   fi
   echo "setup: creating $VENV with $("$base" -c 'import sys; print(sys.executable, sys.version.split()[0])')"
   "$base" -m venv "$VENV"
