@@ -152,3 +152,18 @@ def test_the_map_sees_a_circle_and_an_upward_import():
     made_up = {"wildpose.io.a": {"wildpose.tracker.b"}, "wildpose.tracker.b": {"wildpose.io.a"}}
     assert cycles(made_up) == [["wildpose.io.a", "wildpose.tracker.b"]]
     assert layer_of("wildpose.tracker.b") > layer_of("wildpose.io.a")
+
+
+def test_lazy_package_names_are_not_shadowed_by_modules():
+    """wildpose.synth exports its names on first use; a submodule of the same name, once
+    imported, would replace the exported function with itself."""
+    import importlib
+    import pkgutil
+    import types
+
+    import wildpose.synth as synth
+
+    for m in pkgutil.iter_modules(synth.__path__):
+        importlib.import_module(f"wildpose.synth.{m.name}")
+    for name in synth.__all__:
+        assert not isinstance(getattr(synth, name), types.ModuleType), name

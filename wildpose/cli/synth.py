@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         from wildpose.io.folders import OutputFolder
-        from wildpose.synth.composite import composite, load_posed_rgbd
+        from wildpose.synth.compositing import composite, load_posed_rgbd
         from wildpose.synth.sequence import generate
         from wildpose.synth.writer import write_tum
 

@@ -11,8 +11,9 @@ See :class:`SceneConfig` for every option, :func:`composite` for real background
 import importlib
 
 # Each public name and the module that defines it, imported on first use: the generator
-# needs torch and OpenCV, its config does not, so wp-synth --help starts at once.
-_HOMES = {"composite": "composite", "load_posed_rgbd": "composite", "PhotometricConfig": "config",
+# needs torch and OpenCV, its config does not, so wp-synth --help starts at once. (No
+# module is named like a name exported here: importing it would shadow the name.)
+_HOMES = {"composite": "compositing", "load_posed_rgbd": "compositing", "PhotometricConfig": "config",
           "SceneConfig": "config", "SynthSequence": "sequence", "generate": "sequence",
           "write_tum": "writer"}
 

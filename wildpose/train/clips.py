@@ -240,7 +240,7 @@ def _tum_sequence(folder: Path, max_dt: float) -> dict:
 
 def _posed_rgbd_sequence(folder: Path) -> dict:
     """A folder in the posed RGB-D layout (depth in millimetres, no masks)."""
-    from ..synth.composite import posed_rgbd_listing
+    from ..synth.compositing import posed_rgbd_listing
 
     rgb, depth, c2w, intrinsics = posed_rgbd_listing(folder)
     return {"rgb": rgb, "depth": depth, "c2w": c2w, "intrinsics": intrinsics,
