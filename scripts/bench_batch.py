@@ -18,8 +18,11 @@ Ray path's overhead per video from the clock times the workers report. The slots
 - ``idle_after_last_task_s``: a worker with nothing left while another finishes (uneven
   videos, not a cost per video).
 
-overhead per video = (in-task rest + waits) / videos, and ``overhead_fraction`` is that
-over the mean ``stage_s``.
+``overhead_fraction`` = (in-task rest + waits) / videos over the mean ``stage_s``: the
+Ray path's cost per video for this batch, with each worker's start (its wait for its first
+task: a Python process that imports Ray, once per worker for the cluster's life) spread
+over the batch's few videos. ``steady_overhead_fraction`` leaves the workers' start out
+(the waits between tasks and the in-task rest, per video): what a long batch pays.
 
 The machine's load (``uptime``) is recorded with the numbers: on a shared machine the two
 paths compete with other work differently.
@@ -82,11 +85,13 @@ def sequential(videos, K, out: Path) -> dict:
 
 
 def on_ray(videos, K, out: Path, cpus: int) -> dict:
-    env = {"PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     import ray
 
+    # The workers import this checkout (inherited from the cluster's environment, as an
+    # installed package would be; a runtime_env would start other workers than the cluster's).
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
     t = time.perf_counter()
-    ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+    ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
     start_s = time.perf_counter() - t
     try:
         with connect(None):  # the cluster just started (wp-batch's own path from here on)
@@ -115,14 +120,15 @@ def summarise(outs: list[dict], started: float, wall: float, start_s: float, slo
     between = sum(b["started"] - a["ended"] for w in workers.values() for a, b in zip(w, w[1:]))
     in_task = sum(o["task_s"] - o["seconds"] for o in outs)
     idle_end = sum(started + wall - w[-1]["ended"] for w in workers.values())
-    per_video = (first_wait + between + in_task) / n
+    per_video, steady = (first_wait + between + in_task) / n, (between + in_task) / n
     frames = sum(o["frames"] for o in outs)
     return {"cluster_start_s": start_s, "wall_s": wall, "videos_per_hour": n / wall * 3600,
             "frames_per_s": frames / wall, "frames_per_s_per_cpu": frames / wall / slots, "frames": frames,
             "slots": slots, "workers": len(workers), "stage_s": stage, "task_s": [o["task_s"] for o in outs],
             "wait_first_task_s": first_wait, "wait_between_tasks_s": between, "in_task_outside_stage_s": in_task,
             "idle_after_last_task_s": idle_end, "overhead_per_video_s": per_video,
-            "overhead_fraction": per_video / (sum(stage) / n)}
+            "overhead_fraction": per_video / (sum(stage) / n), "steady_overhead_per_video_s": steady,
+            "steady_overhead_fraction": steady / (sum(stage) / n)}
 
 
 def main() -> None:

@@ -49,8 +49,14 @@ def videos(tmp_path_factory):
 @pytest.fixture(scope="module")
 def cluster():
     # The workers import this repository, and this module for wp-eval's injected pipeline.
-    env = {"PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests"), os.environ.get("PYTHONPATH", "")])}
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+    # (in the environment the cluster's processes inherit: a runtime_env would make Ray start
+    # separate workers for it instead of the ones it starts with the cluster)
+    before = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO), str(REPO / "tests"), before or ""])
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    finally:
+        os.environ.pop("PYTHONPATH") if before is None else os.environ.update(PYTHONPATH=before)
     yield
     ray.shutdown()
 
