@@ -124,7 +124,9 @@ def summarise(outs: list[dict], started: float, wall: float, start_s: float, slo
     frames = sum(o["frames"] for o in outs)
     return {"cluster_start_s": start_s, "wall_s": wall, "videos_per_hour": n / wall * 3600,
             "frames_per_s": frames / wall, "frames_per_s_per_cpu": frames / wall / slots, "frames": frames,
+            "frames_per_cpu_s": frames / sum(o["cpu_s"] for o in outs),
             "slots": slots, "workers": len(workers), "stage_s": stage, "task_s": [o["task_s"] for o in outs],
+            "cpu_s": [o["cpu_s"] for o in outs],
             "wait_first_task_s": first_wait, "wait_between_tasks_s": between, "in_task_outside_stage_s": in_task,
             "idle_after_last_task_s": idle_end, "overhead_per_video_s": per_video,
             "overhead_fraction": per_video / (sum(stage) / n), "steady_overhead_per_video_s": steady,

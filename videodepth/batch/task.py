@@ -76,12 +76,13 @@ def set_threads(n: int) -> None:
 
 def run_stage(job: Job, *, stage: str, threads: int, device: str | None = None) -> dict:
     """Run one video through wp-depth (``stage`` "depth") or wp-pose ("pose"). Returns
-    ``seconds`` (the stage's wall time) and ``frames`` (frames tracked)."""
+    ``seconds`` (the stage's wall time), ``cpu_s`` (its processor time, all threads: on a
+    busy machine the fair measure of its cost) and ``frames`` (frames tracked)."""
     argv = stage_argv(job, stage, threads, device)
     if Path(job.output).exists():  # incomplete, or complete and the batch asked to redo it
         argv.append("--overwrite")
     args = stage_parser(stage).parse_args(argv[1:])
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     if stage == "depth":
         from videodepth.cli import run
 
@@ -92,7 +93,7 @@ def run_stage(job: Job, *, stage: str, threads: int, device: str | None = None) 
 
         out = run(args, argv)
         frames = json.loads((out / "run.json").read_text())["counts"]["frames"]
-    return {"seconds": time.perf_counter() - t, "frames": frames}
+    return {"seconds": time.perf_counter() - t, "cpu_s": time.process_time() - cpu, "frames": frames}
 
 
 def _one_line(text: str) -> str:
