@@ -71,7 +71,7 @@ def sequential(videos, K, out: Path) -> dict:
     from videodepth.cli import main as wp_depth
 
     times, frames = [], 0
-    t0 = time.perf_counter()
+    t0, cpu = time.perf_counter(), time.process_time()
     for v in videos:
         t = time.perf_counter()
         if wp_depth([str(v), "--intrinsics", *K, "--out", str(out / v.stem), "--quiet", "--threads", "1",
@@ -79,8 +79,9 @@ def sequential(videos, K, out: Path) -> dict:
             raise SystemExit(f"wp-depth failed on {v}")
         times.append(time.perf_counter() - t)
         frames += json.loads((out / v.stem / "depth_run.json").read_text())["pose_frames"]
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu
     return {"wall_s": wall, "videos_per_hour": len(videos) / wall * 3600, "frames_per_s": frames / wall,
+            "frames_per_cpu_s": frames / cpu,
             "per_video_s": times, "frames": frames}
 
 
