@@ -213,12 +213,12 @@ def started_cluster(tmp_path):
         shutil.rmtree(temp, ignore_errors=True)
 
 
-def test_address_joins_a_cluster_started_with_ray_start(started_cluster, videos, tmp_path):
+def test_address_joins_a_cluster_started_with_ray_start_and_runs_the_pose_stage(started_cluster, videos, tmp_path):
     address, env = started_cluster
     src, K = videos
     out = tmp_path / "batch"
     cmd = [sys.executable, "-m", "videodepth.batch.cli", str(src / "a.mp4"), "--out", str(out),
-           "--intrinsics", *K, *FAST, "--address", address, "--no-progress"]
+           "--intrinsics", *K, "--stage", "pose", "--max-frames", "6", "--address", address, "--no-progress"]
     host, port = address.split(":")
     deadline = time.monotonic() + 120
     while True:  # the head takes a while to listen on a busy machine
@@ -230,7 +230,10 @@ def test_address_joins_a_cluster_started_with_ray_start(started_cluster, videos,
             time.sleep(1)
     run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
-    assert _ledger(out)["a"]["status"] == "done" and (out / "a" / "depth_run.json").is_file()
+    rec = _ledger(out)["a"]
+    assert rec["status"] == "done" and rec["frames"] == 6 and not (out / "a" / "depth_run.json").exists()
+    info = json.loads((out / "a" / "run.json").read_text())  # wp-pose's folder, from wp-pose's command
+    assert info["counts"]["frames"] == 6 and info["command_line"].startswith(f"wp-pose {src / 'a.mp4'} ")
 
 
 def test_ctrl_c_cancels_the_running_videos_and_leaves_no_partial_folder(videos, tmp_path):

@@ -24,6 +24,7 @@ import os
 import sys
 from pathlib import Path
 
+from wildpose import __version__
 from wildpose.cli.common import HelpFormatter, non_negative_float, non_negative_int, positive_float, run_command
 from wildpose.errors import InputError, WildPoseError
 
@@ -61,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--stage", 1, choices=("pose", "depth"), default="depth",
         help="depth: wp-depth per video; pose: wp-pose")
     add("--no-progress", 0, action="store_true", help="no progress bar")
+    add("--version", 0, action="version", version=f"%(prog)s {__version__}")
     return ap
 
 
@@ -98,17 +100,17 @@ def stage_options(rest: list[str], stage: str) -> tuple[list[str], list[str]]:
     from .task import stage_parser
 
     tokens = []
-    for k, t in enumerate(rest):
+    for k, t in enumerate(["input", *rest, "--out", "out"]):  # what the stage requires, at -1
         tok = _Token(t)
-        tok.position = k
+        tok.position = k - 1 if 0 < k <= len(rest) else -1
         tokens.append(tok)
     parser = stage_parser(stage)
     ns, extras = parser.parse_known_args(tokens)
     unknown = [t for t in extras if t.startswith("-")]
     if unknown:
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
-    positional = [t for t in (ns.input, *extras) if isinstance(t, _Token)]
-    taken = {t.position for t in positional}
+    positional = [t for t in (ns.input, *extras) if isinstance(t, _Token) and t.position >= 0]
+    taken = {t.position for t in positional} | {-1}
     for flag in ("pose_dir", "example"):
         if getattr(ns, flag, None):
             raise InputError(f"--{flag.replace('_', '-')} is not a wp-batch option: each input is a video")
