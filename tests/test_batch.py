@@ -96,6 +96,11 @@ def _same_outputs(a: Path, b: Path) -> None:
             x, y = (json.loads((f / n).read_text()) for f in (a, b))
             for k in ("frames", "depth_size", "points", "prior_scale_to_poses", "config"):
                 assert x[k] == y[k], (n, k)
+        elif n == "report.html":  # its summary holds the timings and the command line
+            x, y = ((f / n).read_text() for f in (a, b))
+            for pattern in (r"<h2>[^<]*</h2>", r"data:image/png;base64,[A-Za-z0-9+/=]+"):
+                assert re.findall(pattern, x) == re.findall(pattern, y), (n, pattern)
+            assert re.findall(r"data:image/png;base64,", x), n
         else:
             assert (a / n).read_bytes() == (b / n).read_bytes(), n
 
