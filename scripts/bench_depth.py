@@ -61,6 +61,7 @@ from eval.metrics import DepthEvalConfig, depth_metrics  # noqa: E402
 from videodepth.cvd import CVDConfig, optimize_depth, scale_intrinsics  # noqa: E402
 from videodepth.fusion import chamfer_distance, sample_mesh, tsdf_mesh  # noqa: E402
 from videodepth.metrics import simulate_ba_init, simulate_mono_depth, temporal_consistency  # noqa: E402
+from videodepth.pipeline import DEPTH_OUTPUTS as DEPTH_FILES  # noqa: E402
 
 PRIOR = ("GT depth at 1/2 res, 15% smooth log-depth warp (correlated over 1/10 of the width), "
          "10% per-frame scale error")
@@ -91,7 +92,8 @@ def load_sequence(name: str, args) -> dict:
                "c2w": seq.gt_c2w, "K": seq.intrinsics}
         if args.track_all_frames:
             return {**out, "tracked": lambda: np.stack(list(full.frames())), "positions": sel,
-                    "tracked_depth": lambda: np.stack([full.depth(i) for i in range(len(full))])}
+                    "tracked_depth": lambda: np.stack([full.depth(i) for i in range(len(full))]),
+                    "tracked_c2w": lambda: full.gt_c2w}
     else:
         from wildpose.synth import SceneConfig, generate
 
@@ -102,7 +104,7 @@ def load_sequence(name: str, args) -> dict:
                "K": seq.intrinsics}
     n = len(out["rgb"])
     return {**out, "tracked": lambda: out["rgb"], "positions": np.arange(n),
-            "tracked_depth": lambda: out["gt"]}
+            "tracked_depth": lambda: out["gt"], "tracked_c2w": lambda: out["c2w"]}
 
 
 def run_simulated(seq: dict, args, cfg: CVDConfig) -> dict:
@@ -151,8 +153,10 @@ def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict
             write_simulated_prior(seq["tracked_depth"](), prior, args.seed)
     if not (folder / "poses.npz").is_file():
         run_pose(tracked, seq["K"], folder, depth_prior=prior, overwrite=True, progress=False)
+    if args.gt_poses:
+        folder = gt_pose_folder(folder, seq["tracked_c2w"](), work / (folder.name + "-gtposes"))
     depth_cfg = DepthStageConfig(cvd=cfg, every=every, save_init=True, mesh=False, exports=(),
-                                 preview=False)
+                                 preview=False, init=args.depth_init)
     summary = run_depth(folder, tracked, depth_prior=prior, config=depth_cfg, overwrite=True,
                         progress=False)
     pose = read_pose_outputs(folder)
@@ -166,11 +170,40 @@ def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict
     pred = np.stack([pre.to_input_resolution(d) for d in depth])
     half = np.stack([cv2.resize(d, (size[1] // 2, size[0] // 2), interpolation=cv2.INTER_AREA)
                      for d in pred])
-    return {"pred": pred, "init": np.stack([pre.to_input_resolution(d) for d in init]),
-            "c2w": c2w, "gt": seq["gt"] / s, "metres_per_unit": s, "half": half,
-            "cvd_s": summary["timings_s"]["cvd"], "flow_s": summary["cvd"]["flow_s"],
-            "pair_elements": summary["cvd"].get("stage2_elements"),
-            "prior_scale_to_poses": summary["prior_scale_to_poses"], "pose_ate_m": traj.rmse}
+    out = {"pred": pred, "init": np.stack([pre.to_input_resolution(d) for d in init]),
+           "c2w": c2w, "gt": seq["gt"] / s, "metres_per_unit": s, "half": half,
+           "cvd_s": summary["timings_s"]["cvd"], "flow_s": summary["cvd"]["flow_s"],
+           "pair_elements": summary["cvd"].get("stage2_elements"), "aligned_c2w": traj.aligned_c2w,
+           "prior_scale_to_poses": summary["prior_scale_to_poses"], "pose_ate_m": traj.rmse,
+           "moving_pose": np.stack([pre.to_input_resolution(p) for p in pose.static_prob[positions]]) < 0.5}
+    if (folder / "mvs.npz").is_file():
+        with np.load(folder / "mvs.npz") as f:
+            out["stereo_raw"] = np.stack([pre.to_input_resolution(1 / d) for d in f["raw_disparity"]])
+            out["stereo_conf"] = np.stack([pre.to_input_resolution(c) for c in f["confidence"]])
+        out["mvs"] = summary["mvs"]
+    # The masks wp-depth writes for the depth frames (refined ones with the stereo start).
+    masks = dict(pose.dynamic_masks)
+    out["moving_depth"] = np.stack([masks[int(f)] for f in pose.frame_indices[positions]])
+    return out
+
+
+def gt_pose_folder(folder: Path, gt_c2w: np.ndarray, dest: Path) -> Path:
+    """A copy of the pose folder ``folder`` whose poses are the ground truth brought into the
+    reconstruction's frame and scale (Sim(3) of the ground truth onto the tracked poses), so
+    that the depth stage runs on exact poses with the pose stage's other outputs."""
+    import shutil
+
+    from eval.metrics.trajectory import align_trajectory
+
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(folder, dest, ignore=shutil.ignore_patterns(*DEPTH_FILES))
+    with np.load(folder / "poses.npz") as f:
+        arrays = {k: f[k] for k in f.files}
+    aligned = align_trajectory(gt_c2w, arrays["c2w"], "sim3")[0]
+    arrays["c2w"] = aligned
+    np.savez(dest / "poses.npz", **arrays)
+    return dest
 
 
 def evaluate(name: str, args, cfg: CVDConfig, mesh: bool, work: Path) -> dict:
@@ -194,6 +227,20 @@ def evaluate(name: str, args, cfg: CVDConfig, mesh: bool, work: Path) -> dict:
     for key in ("pose_ate_m", "prior_scale_to_poses"):  # wp-pose only
         if key in r:
             out[key] = r[key]
+    if "moving_depth" in r:  # wp-pose only: the masks, before and after the depth stage
+        out.update(mask_metrics(r["moving_pose"], r["moving_depth"], seq["dynamic"], gt > 0))
+        m_static = depth_metrics(np.where(seq["dynamic"], 0, r["pred"]), np.where(seq["dynamic"], 0, gt), proto)
+        out["delta125_static_cvd"] = m_static.delta1
+    if "stereo_raw" in r:  # the stereo alone (raw), on its confident pixels
+        conf = r["stereo_conf"] > 0.5
+        valid = (gt > 0.1) & ~seq["dynamic"]
+        m_conf = depth_metrics(np.where(conf, r["stereo_raw"], 0), gt, proto)
+        out.update({"stereo_confident_coverage": float((conf & valid).sum() / max(valid.sum(), 1)),
+                    "absrel_stereo_confident": m_conf.abs_rel, "delta125_stereo_confident": m_conf.delta1,
+                    "mvs_s_per_frame": r["mvs"]["mvs_s_per_frame"], "mvs_peak_rss_mb": r["mvs"]["peak_rss_mb"],
+                    "mvs_sources_per_frame": r["mvs"]["sources_per_frame"]})
+    if mesh and "aligned_c2w" in r:  # against the sensor's mesh, both in the GT frame (cm)
+        out["mesh_chamfer_gt_cm"] = mesh_chamfer_to_sensor(seq, r)
     if mesh:  # on the (H // 2, W // 2) grid of the input frames; in ground-truth centimetres
         depth = r["half"]
         hd, wd = depth.shape[1:]
@@ -206,6 +253,36 @@ def evaluate(name: str, args, cfg: CVDConfig, mesh: bool, work: Path) -> dict:
         out["mesh_chamfer_cm"] = 100 * r["metres_per_unit"] * chamfer_distance(
             sample_mesh(mesh_cvd, 30000), sample_mesh(mesh_gt, 30000))
     return out
+
+
+def mask_metrics(moving_pose: np.ndarray, moving_depth: np.ndarray, dynamic: np.ndarray,
+                 valid: np.ndarray) -> dict:
+    """Pixels marked moving (all, and static ground truth) and IoU with the true dynamic
+    mask, of the pose stage's masks and of those the depth stage writes."""
+    out = {}
+    for tag, m in (("pose", moving_pose), ("depth", moving_depth)):
+        m = m.astype(bool)
+        out[f"moving_fraction_{tag}"] = float(m[valid].mean())
+        out[f"false_moving_fraction_{tag}"] = float(m[valid & ~dynamic].mean())
+        if dynamic.any():
+            out[f"mask_iou_{tag}"] = float((m & dynamic).sum() / max((m | dynamic).sum(), 1))
+    return out
+
+
+def mesh_chamfer_to_sensor(seq: dict, r: dict) -> float:
+    """Chamfer distance (cm) of the TSDF mesh of the predicted depth (metric by the Sim(3)
+    trajectory alignment, at the aligned poses) to the TSDF mesh of the ground-truth depth
+    at the ground-truth poses, on the (H // 2, W // 2) grid of the input frames."""
+    depth = r["half"] * r["metres_per_unit"]
+    hd, wd = depth.shape[1:]
+    gt = seq["gt"]
+    small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in seq["rgb"]])
+    gt_small = np.stack([cv2.resize(g, (wd, hd), interpolation=cv2.INTER_NEAREST) for g in gt])
+    K_half = scale_intrinsics(np.asarray(seq["K"], np.float64), gt.shape[1:], (hd, wd))
+    static = _down_mask(seq["dynamic"], 2)[:, :hd, :wd] < 0.5
+    mesh_pred = tsdf_mesh(depth, small, r["aligned_c2w"], K_half, static)
+    mesh_gt = tsdf_mesh(gt_small, small, seq["c2w"], K_half, static)
+    return 100 * chamfer_distance(sample_mesh(mesh_pred, 30000), sample_mesh(mesh_gt, 30000))
 
 
 def main() -> None:
@@ -235,17 +312,24 @@ def main() -> None:
     ap.add_argument("--prior", choices=["none", "simulated"], default="none",
                     help="with --init wp-pose: a simulated mono-depth prior for both stages "
                          "(wp-depth --depth-prior)")
+    ap.add_argument("--depth-init", choices=["mvs", "ba"], default="mvs",
+                    help="with --init wp-pose: the depth stage's start (wp-depth --init)")
+    ap.add_argument("--gt-poses", action="store_true",
+                    help="with --init wp-pose: the depth stage runs on the ground-truth poses "
+                         "(Sim(3)-aligned into the reconstruction), isolating it from the tracker")
     ap.add_argument("--inputs-cache", metavar="DIR",
                     help="with --init wp-pose: keep the pose-stage folders (and prior maps) in "
                          "DIR and reuse them on later runs")
     args = ap.parse_args()
-    if args.init != "wp-pose" and (args.prior != "none" or args.track_all_frames or args.inputs_cache):
-        ap.error("--prior, --track-all-frames and --inputs-cache need --init wp-pose")
+    if args.init != "wp-pose" and (args.prior != "none" or args.track_all_frames or args.inputs_cache
+                                   or args.gt_poses):
+        ap.error("--prior, --track-all-frames, --gt-poses and --inputs-cache need --init wp-pose")
     torch.set_num_threads(args.threads)
     cfg = CVDConfig(stage1_iters=args.stage1_iters, stage2_iters=args.stage2_iters,
                     si_scale=args.si_scale, grad_beta=args.grad_beta, w_normal=args.w_normal,
                     device=args.device)
-    init = INIT if args.init == "simulated" else "wp-pose (weight-free frontend)" + (
+    init = INIT if args.init == "simulated" else f"wp-pose (weight-free frontend), start {args.depth_init}" + (
+        ", ground-truth poses" if args.gt_poses else "") + (
         ", hololens: all frames tracked, depth on every 10th" if args.track_all_frames else "") + (
         f", depth prior: {PRIOR}" if args.prior == "simulated" else "")
     result = {"init": init, "threads": args.threads, "device": args.device or "cpu",
@@ -259,7 +343,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-depth-") as tmp:
         work = Path(args.inputs_cache or tmp)
         for name in names:
-            first_synth = bool(args.synth) and name == f"synth-{args.synth[0]}" and not args.no_mesh
+            first_synth = not args.no_mesh and (
+                (bool(args.synth) and name == f"synth-{args.synth[0]}") or
+                (name == "hololens-000" and args.init == "wp-pose"))
             result["sequences"][name] = evaluate(name, args, cfg, first_synth, work)
             if name == "hololens-000":
                 result["cvd_s_per_frame"] = result["sequences"][name]["cvd_s_per_frame"]

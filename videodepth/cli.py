@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--window", type=positive_int, default=CVDConfig.window,
                     help="frames per optimisation window, more than the 16 that consecutive windows "
                          "share (bounds memory)")
+    ap.add_argument("--init", choices=("mvs", "ba"), default="mvs",
+                    help="the consistency optimiser's start and prior without --depth-prior: mvs = "
+                         "multi-view stereo from all tracked frames (it also refines the motion "
+                         "masks), ba = the pose stage's keyframe disparity (default: mvs)")
     ap.add_argument("--depth-every", type=positive_int, default=1, metavar="K",
                     help="depth for every K-th tracked frame only; the pose stage still tracks "
                          "all frames, which gives better poses than --stride K (default 1)")
@@ -63,7 +67,7 @@ def depth_config(args) -> DepthStageConfig:
                     window=args.window, device=args.device)
     return DepthStageConfig(cvd=cvd, mesh=args.mesh, mesh_formats=args.mesh_formats,
                             exports=args.export, preview=not args.no_preview,
-                            every=args.depth_every)
+                            every=args.depth_every, init=args.init)
 
 
 def _example_scene():
@@ -113,9 +117,12 @@ def _run(args, command: list[str]) -> int:
     every = (f" (1 in {summary['every']} of {summary['pose_frames']} tracked)"
              if summary["every"] > 1 else "")
     mesh = f", {summary['mesh_triangles']} mesh triangles" if cfg.mesh else ""
+    mvs = summary.get("mvs")
+    stereo = (f", stereo {mvs['mvs_s_per_frame']:.2f} s/frame (peak {mvs['peak_rss_mb']:.0f} MB)"
+              if mvs else "")
     print(f"wp-depth: {summary['frames']} frames{every}, depth {summary['depth_size'][1]}x"
           f"{summary['depth_size'][0]}, {summary['points']} points{mesh}; depth stage "
-          f"{tm['total']:.1f} s (CVD {tm['cvd']:.1f} s), total {time.perf_counter() - t:.1f} s "
+          f"{tm['total']:.1f} s (CVD {tm['cvd']:.1f} s{stereo}), total {time.perf_counter() - t:.1f} s "
           f"-> {out}", file=sys.stderr)
     return 0
 

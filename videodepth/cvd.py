@@ -394,7 +394,9 @@ class _Priors:
 
     SCALES = (1, 2, 4, 8)
 
-    def __init__(self, y0: Tensor, gray: Tensor, K: Tensor, cfg: CVDConfig) -> None:
+    def __init__(self, y0: Tensor, gray: Tensor, K: Tensor, cfg: CVDConfig,
+                 weight: Tensor | None = None) -> None:
+        # weight: optional [n, h, w] per-pixel weight of the si and gradient terms.
         n, h, w = y0.shape
         fx, fy, cx, cy = K.tolist()
         dev = y0.device
@@ -404,7 +406,9 @@ class _Priors:
         self.y0 = y0
         self.n0 = self._normals(y0)[0]
         self.relief0 = [self._relief(y0[:, ::k, ::k]) for k in self.SCALES]
-        self.beta = [torch.ones_like(r) for r in self.relief0]
+        self.wk = [None if weight is None else weight[:, ::k, ::k] for k in self.SCALES]
+        self.weight = weight
+        self.beta = [torch.ones_like(r) if wk is None else wk.clone() for r, wk in zip(self.relief0, self.wk)]
         edges = _forward_diff(gray, 2).abs() + _forward_diff(gray, 1).abs()
         alpha = torch.exp(-edges / cfg.edge_sigma)
         alpha[:, -1, :] = 0  # no forward difference on the last row / column
@@ -420,6 +424,8 @@ class _Priors:
         """Re-weights the gradient-matching term from the current log disparity ``y``."""
         self.beta = [torch.exp(-self.cfg.grad_beta * (self._relief(y[:, ::k, ::k]) - r0).abs_())
                      .neg_().add_(1) for k, r0 in zip(self.SCALES, self.relief0)]
+        if self.weight is not None:
+            self.beta = [b.mul_(wk) for b, wk in zip(self.beta, self.wk)]
 
     def _normals(self, y: Tensor) -> tuple[list[Tensor], Tensor]:
         # Components of the unit normals (3 x [n, h, w]) and 1 / |m|.
@@ -440,6 +446,8 @@ class _Priors:
         grad = g - (1 - cfg.si_scale) * mean
         si = float((g - mean).pow(2).mean() + cfg.si_scale * mean.pow(2).mean())
         grad.mul_(2 * cfg.w_si / count)
+        if self.weight is not None:
+            grad.mul_(self.weight)
         # Multi-scale gradient matching on the subgrids g[::k, ::k] (cost ~ 1/k^2).
         gm = 0.0
         for k, beta in zip(self.SCALES, self.beta):
@@ -477,7 +485,8 @@ def _adam_step(opt: torch.optim.Optimizer, params: list[Tensor], grads: list[Ten
 
 def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Tensor,
                      y_start: Tensor, static: Tensor, gray: Tensor, cfg: CVDConfig,
-                     tick: Callable[[int], None]) -> tuple[Tensor, Tensor, dict]:
+                     tick: Callable[[int], None], prior_weight: Tensor | None = None
+                     ) -> tuple[Tensor, Tensor, dict]:
     """Both stages on one window; returns log disparity, u (both [n, h, w]) and losses."""
     n = y0.shape[0]
     u0 = static.clamp(max=cfg.u_init_max).clamp(1e-3, 1.0)
@@ -492,7 +501,8 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
     pairs = _PairTerms(step_flows, c2w, K, static, y_start, st, cfg)
     stats["stage1_elements"] = len(pairs)
     sub = (slice(None), slice(None, None, st), slice(None, None, st))
-    priors = _Priors(y0[sub].contiguous(), gray[sub].contiguous(), K / st, cfg)
+    priors = _Priors(y0[sub].contiguous(), gray[sub].contiguous(), K / st, cfg,
+                     None if prior_weight is None else prior_weight[sub].contiguous())
     base_full = torch.exp(y_start)
     base = base_full[sub].contiguous()
     med = base_full.flatten(1).median(1).values[:, None, None]
@@ -520,7 +530,7 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
 
     # Stage 2: per-pixel log disparity and u; the priors' reference is the stage-1-aligned
     # initialisation (as in MegaSaM), so the scale anchor keeps stage 1's per-frame scales.
-    priors = _Priors(y_init, gray, K, cfg)
+    priors = _Priors(y_init, gray, K, cfg, prior_weight)
     pairs = _PairTerms(step_flows, c2w, K, static, y_init, 1, cfg)
     stats["stage2_elements"] = len(pairs)
     y, u = y_init.clone(), u0.clone()
@@ -554,7 +564,7 @@ def _windows(n: int, size: int, overlap: int) -> list[tuple[int, int]]:
 @torch.no_grad()
 def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
                    config: CVDConfig | None = None, flow_provider: FlowProvider | None = None,
-                   progress: Callable[[int], None] | None = None) -> CVDResult:
+                   progress: Callable[[int], None] | None = None, prior_weight=None) -> CVDResult:
     """Consistent per-frame depth for a video with known camera poses.
 
     Args:
@@ -570,6 +580,9 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
         config: :class:`CVDConfig`.
         flow_provider: flow function for the pairs; default :class:`~videodepth.flow.DISFlow`.
         progress: optional callable receiving the number of finished iterations.
+        prior_weight: optional ``[N, h', w']`` per-pixel weight (>= 0, any resolution) of the
+            scale-invariant and gradient terms that hold the initialisation, e.g. the
+            confidence of a stereo start; None = 1 everywhere.
     Returns:
         :class:`CVDResult` at ``(H // 2, W // 2)``.
     Raises:
@@ -616,6 +629,12 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
         disp[k][bad] = np.median(disp[k][~bad])
     y0_all = torch.log(_resize_maps(disp, (h, w), "init_disp")).to(device)
     static_all = _resize_maps(static_prob, (h, w), "static_prob").clamp(0, 1).to(device)
+    pw_all = None
+    if prior_weight is not None:
+        pw = np.asarray(prior_weight, np.float32)
+        if pw.ndim != 3 or pw.shape[0] != n or not np.isfinite(pw).all() or (pw < 0).any():
+            raise InputError(f"prior_weight must be finite, >= 0, [N={n}, h, w], got {pw.shape}")
+        pw_all = _resize_maps(pw, (h, w), "prior_weight").to(device)
     c2w = c2w.to(device)
 
     provider = flow_provider or DISFlow()
@@ -639,7 +658,8 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
         y_start = torch.where(done[:, None, None], y_out[s0:s1] / w_out[s0:s1].clamp_min(1e-9),
                               y0_all[s0:s1])
         y, u, wstats = _optimize_window(step_flows, c2w[s0:s1], K, y0_all[s0:s1], y_start,
-                                        static_all[s0:s1], gray[s0:s1], cfg, tick)
+                                        static_all[s0:s1], gray[s0:s1], cfg, tick,
+                                        None if pw_all is None else pw_all[s0:s1])
         # Linear ramps over the overlaps blend consecutive windows in log disparity.
         m = s1 - s0
         ramp = torch.ones(m, device=device)

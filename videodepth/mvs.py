@@ -357,6 +357,7 @@ def plane_sweep(ref: Tensor, srcs: Tensor, src_static: Tensor, rel: Tensor, K: T
         raise InputError("plane_sweep needs at least one source view")
     dev, (h, w) = ref.device, ref.shape
     valid = (src_static >= cfg.moving_threshold).float()
+    srcs = srcs * valid  # what moves never reaches the cost, not even through round-off
     rel = rel.to(device=dev, dtype=torch.float64)
 
     planes = torch.linspace(near, far, cfg.planes, device=dev)

@@ -56,6 +56,7 @@ from .export import (
     write_transforms_json,
 )
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
+from .mvs_stage import MVSStageConfig, fusion_uncertainty, mvs_start, write_mvs_npz, write_refined_masks
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +66,7 @@ __all__ = ["DepthStageConfig", "VideoDepthConfig", "run_depth", "run_video_depth
 # Everything the depth stage adds to a pose folder (files and folders).
 DEPTH_OUTPUTS = ("depth.npz", "depth", "points.ply", "mesh.ply", "mesh.obj", "mesh.glb",
                  "sparse", "images", "transforms.json", "depth_exr", "preview.mp4",
-                 "depth_run.json")
+                 "depth_run.json", "mvs.npz")
 _EXPORTS = ("colmap", "nerfstudio", "exr")
 _MESH_FORMATS = ("ply", "obj", "glb")
 
@@ -94,6 +95,12 @@ class DepthStageConfig:
         save_init: also store the optimiser's starting depth (``init_depth``) in
             ``depth.npz``, to see what the consistency optimisation changed (the depth
             benchmark scores both).
+        init: the optimiser's start without a depth prior: ``mvs`` (multi-view stereo from
+            the tracked video, :mod:`videodepth.mvs_stage`; also the prior's per-pixel
+            weight, the refined motion masks and fusion's confidence) or ``ba`` (the BA
+            keyframe disparity propagated to the frames). A depth prior folder, when
+            given, is the start whatever this says.
+        mvs: the stereo's settings (:class:`~videodepth.mvs_stage.MVSStageConfig`).
     """
 
     cvd: CVDConfig = field(default_factory=CVDConfig)
@@ -105,8 +112,12 @@ class DepthStageConfig:
     static_threshold: float = 0.5
     every: int = 1
     save_init: bool = False
+    init: str = "mvs"
+    mvs: MVSStageConfig = field(default_factory=MVSStageConfig)
 
     def __post_init__(self) -> None:
+        if self.init not in ("mvs", "ba"):
+            raise InputError(f"init (--init) must be 'mvs' or 'ba', got {self.init!r}")
         if int(self.every) != self.every or self.every < 1:
             raise InputError(f"every (--depth-every) must be a positive integer, got {self.every}")
         bad = [e for e in self.exports if e not in _EXPORTS]
@@ -348,18 +359,27 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
         init, prior_scale = _prior_disparity(depth_prior, depth_scale, pose, pre, ba_init, sel)
     c2w, static_prob, frame_indices = pose.c2w[sel], pose.static_prob[sel], pose.frame_indices[sel]
     t_read = time.perf_counter() - t0
+    mvs = None
+    if depth_prior is None and cfg.init == "mvs":
+        with progress_bar(progress, n, "multi-view stereo", unit="frame") as bar:
+            mvs = mvs_start(pose, lambda p: _read_frames(pose, frames, pre, p),
+                            lambda f: depth_stage_frames(f, pose.intrinsics, pre), sel, rgb, ba_init,
+                            cfg.mvs, bar.update)
+        init, static_prob = mvs.result.disparity, mvs.result.static_prob
 
     total = cfg.cvd.stage1_iters + cfg.cvd.stage2_iters
     with progress_bar(progress, total * len(_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
               "consistent depth") as bar:
         rgb_d, K_d = depth_stage_frames(rgb, pose.intrinsics, pre)
-        res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cfg.cvd,
-                             progress=bar.update)
+        res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cfg.cvd, progress=bar.update,
+                             prior_weight=None if mvs is None else mvs.prior_weight)
     depth, unc, Kd = res.depth, res.uncertainty, res.intrinsics
     hd, wd = depth.shape[1:]
     small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in rgb_d])
     static = np.stack([cv2.resize(p, (wd, hd), interpolation=cv2.INTER_LINEAR)
                        for p in static_prob]) > cfg.static_threshold
+    if mvs is not None:  # fusion and mesh keep what the stereo or the optimiser trusts
+        unc = fusion_uncertainty(unc, mvs.result.confidence, cfg.mvs.fill_trust)
     names = [f"{int(f):06d}" for f in frame_indices]
 
     t1 = time.perf_counter()
@@ -375,10 +395,16 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                             "13.1 m) and are 0 there; depth.npz holds them", over)
             cloud = fuse_points(depth, small, c2w, Kd, static, unc, cfg.fusion)
             write_ply_points(tmp / "points.ply", cloud)
+            if mvs is not None:  # the refined masks replace the pose stage's for these frames
+                write_mvs_npz(tmp / "mvs.npz", mvs, frame_indices)
+                if (folder / "masks").is_dir():
+                    shutil.copytree(folder / "masks", tmp / "masks")
+                write_refined_masks(tmp, pre, frame_indices, mvs.result.static_prob, cfg.static_threshold)
             bar.update()
             n_tri = 0
             if cfg.mesh:
-                mesh = tsdf_mesh(depth, small, c2w, Kd, static, cfg.fusion)
+                mesh = tsdf_mesh(depth, small, c2w, Kd, static & (unc <= cfg.fusion.max_uncertainty),
+                                 cfg.fusion)
                 n_tri = len(mesh.triangles)
                 for fmt in cfg.mesh_formats:
                     write_mesh(tmp / f"mesh.{fmt}", mesh)
@@ -406,11 +432,14 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
         summary = {
             "frames": n, "every": cfg.every, "pose_frames": len(pose.frame_indices),
             "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(),
-            "init": "depth prior" if depth_prior is not None else "BA keyframe disparity",
+            "init": "depth prior" if depth_prior is not None else (
+                "multi-view stereo" if mvs is not None else "BA keyframe disparity"),
             "depth_prior": None if depth_prior is None else str(depth_prior),
             "prior_scale_to_poses": prior_scale, "points": len(cloud), "mesh_triangles": n_tri,
             "depth_png_out_of_range": int(over), "cvd": res.stats,
+            "mvs": None if mvs is None else mvs.result.stats,
             "timings_s": {"read": t_read, "cvd": res.stats["total_s"],
+                          "mvs": None if mvs is None else mvs.result.stats["mvs_s"],
                           "fusion_export": time.perf_counter() - t1,
                           "total": time.perf_counter() - t0},
             "config": asdict(cfg),
