@@ -182,7 +182,7 @@ def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict
             out["stereo_conf"] = np.stack([pre.to_input_resolution(c) for c in f["confidence"]])
         out["mvs"] = summary["mvs"]
     # The masks wp-depth writes for the depth frames (refined ones with the stereo start).
-    masks = dict(pose.dynamic_masks)
+    masks = dict(pose.dynamic_masks())
     out["moving_depth"] = np.stack([masks[int(f)] for f in pose.frame_indices[positions]])
     return out
 

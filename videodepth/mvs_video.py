@@ -61,9 +61,12 @@ class MVSVideoConfig:
             least this fraction.
         static_min_agree, static_max_cost: a pixel is refined to static when at least this
             many neighbours agree and its matching cost is at most this ...
-        static_max_residual: ... or when the filled static depth warps at least ``best_k``
-            sources onto it with a window-mean grey difference (after one exposure gain per
-            source) of at most this (:func:`~videodepth.mvs.photometric_residual`).
+        static_max_residual: ... or when the filled static depth warps at least
+            ``min(best_k, sources)`` (and 2) sources onto it with a window-mean grey
+            difference (after one exposure gain per source) of at most this
+            (:func:`~videodepth.mvs.photometric_residual`); only the sources' static
+            pixels count, except where the reference is flat ...
+        flat_std: ... (grey standard deviation of its window under this).
     """
 
     sweep: MVSConfig = field(default_factory=MVSConfig)
@@ -77,6 +80,7 @@ class MVSVideoConfig:
     static_min_agree: int = 2
     static_max_cost: float = 0.3
     static_max_residual: float = 0.03
+    flat_std: float = 0.008
 
     def __post_init__(self) -> None:
         if self.min_agree < 1 or self.static_min_agree < 1:
@@ -272,17 +276,25 @@ def video_mvs(frames: np.ndarray, frame_positions: np.ndarray, c2w: np.ndarray, 
     # A moving pixel's depth is not the static scene's: it neither counts nor seeds the fill.
     conf = torch.where(confirmed | (static_in >= sc.moving_threshold), conf, torch.zeros_like(conf))
     filled = torch.stack([fill_disparity(raw[k], conf[k], ba[k], cfg) for k in range(m)])
-    # The filled static scene explains a pixel's colour in the sources: static too.
+    # The filled static scene explains a pixel's colour in the sources: static too. On
+    # textured pixels only the sources' static pixels count (a slow textured object would
+    # match itself); on flat ones, where the flow fails and false alarms repeat in the
+    # neighbouring frames, all count.
     for k, i in enumerate(refs.tolist()):
         src = np.asarray(sources[k], np.int64)
-        if len(src) < sc.best_k:
+        views = max(2, min(sc.best_k, len(src)))
+        if len(src) < views:
             continue
         idx = [slot[int(j)] for j in src]
-        resid, seen_by = photometric_residual(
-            _grey(frames[slot[i]], dev), torch.stack([_grey(frames[j], dev) for j in idx]),
-            _resize(static_prob[idx], (h, w), dev), torch.linalg.inv(c2w_t[src]) @ c2w_t[i],
-            K.tolist(), filled[k], sc)
-        confirmed[k] |= (resid <= cfg.static_max_residual) & (seen_by >= sc.best_k)
+        ref_k, srcs_k = _grey(frames[slot[i]], dev), torch.stack([_grey(frames[j], dev) for j in idx])
+        rel_k = torch.linalg.inv(c2w_t[src]) @ c2w_t[i]
+        mu = box_mean(ref_k, sc.ncc_radius)
+        flat = (box_mean(ref_k * ref_k, sc.ncc_radius) - mu * mu) < cfg.flat_std ** 2
+        for masks, where in ((_resize(static_prob[idx], (h, w), dev), None),
+                             (torch.ones(len(idx), h, w, device=dev), flat)):
+            resid, seen_by = photometric_residual(ref_k, srcs_k, masks, rel_k, K.tolist(), filled[k], sc)
+            ok = (resid <= cfg.static_max_residual) & (seen_by >= views)
+            confirmed[k] |= ok if where is None else ok & where
     static_out = torch.where(confirmed, torch.ones_like(static_in), static_in)
     check_s = time.perf_counter() - tc
     total = time.perf_counter() - t0
