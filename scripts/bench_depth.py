@@ -60,7 +60,12 @@ from eval.datasets import load  # noqa: E402
 from eval.metrics import DepthEvalConfig, depth_metrics  # noqa: E402
 from videodepth.cvd import CVDConfig, optimize_depth, scale_intrinsics  # noqa: E402
 from videodepth.fusion import chamfer_distance, sample_mesh, tsdf_mesh  # noqa: E402
-from videodepth.metrics import simulate_ba_init, simulate_mono_depth, temporal_consistency  # noqa: E402
+from videodepth.metrics import (  # noqa: E402
+    local_trajectory_scale,
+    simulate_ba_init,
+    simulate_mono_depth,
+    temporal_consistency,
+)
 from videodepth.pipeline import DEPTH_OUTPUTS as DEPTH_FILES  # noqa: E402
 
 PRIOR = ("GT depth at 1/2 res, 15% smooth log-depth warp (correlated over 1/10 of the width), "
@@ -190,7 +195,9 @@ def run_pipeline(name: str, seq: dict, args, cfg: CVDConfig, work: Path) -> dict
 def gt_pose_folder(folder: Path, gt_c2w: np.ndarray, dest: Path) -> Path:
     """A copy of the pose folder ``folder`` whose poses are the ground truth brought into the
     reconstruction's frame and scale (Sim(3) of the ground truth onto the tracked poses), so
-    that the depth stage runs on exact poses with the pose stage's other outputs."""
+    that the depth stage runs on exact poses with the pose stage's other outputs; the
+    keyframe disparities are divided by the local ratio of the two trajectories' scales
+    (``videodepth.metrics.local_trajectory_scale``), which the tracker's drift varies."""
     import shutil
 
     from eval.metrics.trajectory import align_trajectory
@@ -201,6 +208,12 @@ def gt_pose_folder(folder: Path, gt_c2w: np.ndarray, dest: Path) -> Path:
     with np.load(folder / "poses.npz") as f:
         arrays = {k: f[k] for k in f.files}
     aligned = align_trajectory(gt_c2w, arrays["c2w"], "sim3")[0]
+    # The BA disparity follows the tracker's drifting scale: bring it into the exact poses'.
+    local = local_trajectory_scale(arrays["c2w"], aligned)
+    with np.load(folder / "keyframes.npz") as f:
+        kf = {k: f[k] for k in f.files}
+    kf["disps"] = (kf["disps"] / local[arrays["keyframe_indices"]][:, None, None]).astype(np.float32)
+    np.savez(dest / "keyframes.npz", **kf)
     arrays["c2w"] = aligned
     np.savez(dest / "poses.npz", **arrays)
     return dest

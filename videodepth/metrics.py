@@ -15,7 +15,7 @@ import numpy as np
 
 from wildpose.errors import InputError
 
-__all__ = ["temporal_consistency", "simulate_ba_init", "simulate_mono_depth"]
+__all__ = ["temporal_consistency", "simulate_ba_init", "simulate_mono_depth", "local_trajectory_scale"]
 
 
 def temporal_consistency(depth: np.ndarray, c2w: np.ndarray, intrinsics,
@@ -120,3 +120,27 @@ def simulate_mono_depth(gt_depth: np.ndarray, seed: int = 0) -> np.ndarray:
     disp = simulate_ba_init(gt_depth, factor=2, noise=0.15, smooth=W / 20, scale_jitter=0.1,
                             seed=seed)
     return np.stack([cv2.resize(1.0 / d, (W, H), interpolation=cv2.INTER_LINEAR) for d in disp])
+
+
+def local_trajectory_scale(pred_c2w: np.ndarray, ref_c2w: np.ndarray, window: int = 15) -> np.ndarray:
+    """``[N]`` ratio of the reference trajectory's local path length to the prediction's,
+    per frame (camera-centre path over the ``window`` frames on each side): how much a
+    drifting tracker's local scale differs from the reference's, e.g. to bring the BA
+    disparity of a tracked reconstruction into the scale of exact poses aligned into it.
+
+    Args:
+        pred_c2w, ref_c2w: ``[N, 4, 4]`` matched poses (same frames, same global frame).
+    """
+    p = np.asarray(pred_c2w, np.float64)[:, :3, 3]
+    r = np.asarray(ref_c2w, np.float64)[:, :3, 3]
+    if p.shape != r.shape:
+        raise InputError(f"trajectories differ in length: {p.shape} vs {r.shape}")
+    dp = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
+    dr = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(r, axis=0), axis=1))]
+    n = len(p)
+    out = np.ones(n)
+    for k in range(n):
+        lo, hi = max(0, k - window), min(n - 1, k + window)
+        if dp[hi] - dp[lo] > 1e-12:
+            out[k] = (dr[hi] - dr[lo]) / (dp[hi] - dp[lo])
+    return out

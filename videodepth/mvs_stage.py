@@ -122,16 +122,16 @@ def fusion_uncertainty(cvd_uncertainty: np.ndarray, confidence: np.ndarray, fill
 
 def write_refined_masks(folder: Path, pre, frame_indices: np.ndarray, static_prob: np.ndarray,
                         threshold: float) -> None:
-    """``masks/dynamic_{frame:06d}.png`` (input resolution, 255 = moving) of the refined
-    static probability ``[M, h, w]``, replacing the pose stage's for those frames."""
+    """``masks/dynamic_{frame:06d}.png`` (input resolution, 255 = moving) of the (refined)
+    static probability ``[M, h, w]`` of the frames ``frame_indices``."""
     for f, p in zip(np.asarray(frame_indices).tolist(), static_prob):
         moving = pre.to_input_resolution(p.astype(np.float32)) < threshold
         save_png(folder / "masks" / f"dynamic_{int(f):06d}.png", moving.astype(np.uint8) * 255)
 
 
 def write_mvs_npz(path: Path, start: MVSStart, frame_indices: np.ndarray) -> None:
-    """``mvs.npz``: the stereo's raw and filled disparity, confidence, refined static
-    probability (``[M, h, w]``), source positions (``[M, S]``, -1 = none), intrinsics."""
+    """``mvs.npz``: the stereo's raw and filled disparity, confidence, matching cost, refined
+    static probability (``[M, h, w]``), source positions (``[M, S]``, -1 = none), intrinsics."""
     res = start.result
     width = max([len(s) for s in res.sources] + [1])
     src = np.full((len(res.sources), width), -1, np.int64)
@@ -140,6 +140,6 @@ def write_mvs_npz(path: Path, start: MVSStart, frame_indices: np.ndarray) -> Non
     with atomic_path(path) as p:
         with open(p, "wb") as fh:
             np.savez_compressed(fh, raw_disparity=res.raw, disparity=res.disparity,
-                                confidence=res.confidence, static_prob=res.static_prob,
+                                confidence=res.confidence, cost=res.cost, static_prob=res.static_prob,
                                 sources=src, frame_indices=np.asarray(frame_indices),
                                 intrinsics=start.intrinsics)

@@ -395,11 +395,13 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                             "13.1 m) and are 0 there; depth.npz holds them", over)
             cloud = fuse_points(depth, small, c2w, Kd, static, unc, cfg.fusion)
             write_ply_points(tmp / "points.ply", cloud)
-            if mvs is not None:  # the refined masks replace the pose stage's for these frames
+            if mvs is not None:
                 write_mvs_npz(tmp / "mvs.npz", mvs, frame_indices)
-                if (folder / "masks").is_dir():
-                    shutil.copytree(folder / "masks", tmp / "masks")
-                write_refined_masks(tmp, pre, frame_indices, mvs.result.static_prob, cfg.static_threshold)
+            # The depth frames' masks: the refined ones with the stereo, else the pose
+            # stage's again (a previous run with the stereo may have replaced them).
+            if (folder / "masks").is_dir():
+                shutil.copytree(folder / "masks", tmp / "masks")
+            write_refined_masks(tmp, pre, frame_indices, static_prob, cfg.static_threshold)
             bar.update()
             n_tri = 0
             if cfg.mesh:
