@@ -82,14 +82,14 @@ class MVSConfig:
     max_baseline: float = 0.2
     target_baseline: float = 0.08
     min_gap: int = 2
-    min_overlap: float = 0.6
-    max_angle_deg: float = 30.0
+    min_overlap: float = 0.4
+    max_angle_deg: float = 45.0
     ncc_radius: int = 3
     ncc_eps: float = 1e-4
     moving_threshold: float = 0.5
     range_percentiles: tuple[float, float] = (1.0, 99.0)
     range_margin: float = 1.5
-    filter_radius: int = 8
+    filter_radius: int = 12
     filter_eps: float = 1e-3
     coarse_to_fine: bool = True
     fine_planes: int = 7

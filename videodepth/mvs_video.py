@@ -55,6 +55,9 @@ class MVSVideoConfig:
         min_agree: agreeing neighbours for full confidence.
         max_cost: matching cost (``1 - ZNCC``) at which the photometric factor of the
             confidence reaches 0 (it is 1 at cost 0, linear in between).
+        keep_cost: the fill keeps the stereo's disparity also without geometric agreement,
+            with weight ``1 - cost / keep_cost`` (a distinct match on a textured static pixel
+            is better than the interpolated BA disparity).
         fill_radii: radii (pixels) of the normalised box filters that spread the
             stereo-to-BA correction into unconfident pixels, fine to coarse.
         fill_support: a radius is used where the confident weight in its window is at
@@ -75,6 +78,7 @@ class MVSVideoConfig:
     rel_tol: float = 0.05
     min_agree: int = 1
     max_cost: float = 0.6
+    keep_cost: float = 0.5
     fill_radii: tuple[int, ...] = (4, 16, 64)
     fill_support: float = 0.1
     static_min_agree: int = 2
@@ -85,8 +89,8 @@ class MVSVideoConfig:
     def __post_init__(self) -> None:
         if self.min_agree < 1 or self.static_min_agree < 1:
             raise InputError("min_agree and static_min_agree must be >= 1")
-        if self.px_tol <= 0 or self.rel_tol <= 0 or self.max_cost <= 0:
-            raise InputError("px_tol, rel_tol and max_cost must be > 0")
+        if min(self.px_tol, self.rel_tol, self.max_cost, self.keep_cost) <= 0:
+            raise InputError("px_tol, rel_tol, max_cost and keep_cost must be > 0")
 
 
 @dataclass
@@ -175,9 +179,10 @@ def geometric_agreement(disp: Tensor, c2w: Tensor, K, neighbours, px_tol: float,
     return agree, seen
 
 
-def fill_disparity(raw: Tensor, conf: Tensor, ba: Tensor, cfg: MVSVideoConfig) -> Tensor:
-    """Disparity ``[h, w]`` from the stereo's ``raw`` where ``conf`` is high and from the BA
-    disparity ``ba`` (corrected by the stereo's log-ratio to it nearby) where it is low."""
+def fill_disparity(raw: Tensor, conf: Tensor, keep: Tensor, ba: Tensor, cfg: MVSVideoConfig) -> Tensor:
+    """Disparity ``[h, w]``: the stereo's ``raw`` with weight ``max(conf, keep)``, the rest
+    from the BA disparity ``ba`` corrected by the stereo's log-ratio to it on the confident
+    (``conf``) pixels nearby."""
     w = conf.clamp(0, 1)
     ratio = torch.log(raw.clamp_min(1e-9)) - torch.log(ba.clamp_min(1e-9))
     if float(w.sum()) < 1:
@@ -192,6 +197,7 @@ def fill_disparity(raw: Tensor, conf: Tensor, ba: Tensor, cfg: MVSVideoConfig) -
             spread = box_mean(dev, r) / sw.clamp_min(1e-6)
             corr = torch.where(sw >= cfg.fill_support, med + spread, corr)
     filled = torch.log(ba.clamp_min(1e-9)) + corr
+    w = torch.maximum(w, keep.clamp(0, 1))
     return torch.exp(w * torch.log(raw.clamp_min(1e-9)) + (1 - w) * filled)
 
 
@@ -275,7 +281,9 @@ def video_mvs(frames: np.ndarray, frame_positions: np.ndarray, c2w: np.ndarray, 
     confirmed = (agree >= cfg.static_min_agree) & (cost <= cfg.static_max_cost)
     # A moving pixel's depth is not the static scene's: it neither counts nor seeds the fill.
     conf = torch.where(confirmed | (static_in >= sc.moving_threshold), conf, torch.zeros_like(conf))
-    filled = torch.stack([fill_disparity(raw[k], conf[k], ba[k], cfg) for k in range(m)])
+    keep = torch.where(confirmed | (static_in >= sc.moving_threshold), (1 - cost / cfg.keep_cost).clamp(0, 1),
+                       torch.zeros_like(cost))
+    filled = torch.stack([fill_disparity(raw[k], conf[k], keep[k], ba[k], cfg) for k in range(m)])
     # The filled static scene explains a pixel's colour in the sources: static too. On
     # textured pixels only the sources' static pixels count (a slow textured object would
     # match itself); on flat ones, where the flow fails and false alarms repeat in the
