@@ -69,7 +69,8 @@ class MVSVideoConfig:
             difference (after one exposure gain per source) of at most this
             (:func:`~videodepth.mvs.photometric_residual`); only the sources' static
             pixels count, except where the reference is flat ...
-        flat_std: ... (grey standard deviation of its window under this).
+        flat_std: ... (grey standard deviation of its window under this; 0 = off: it
+            also lets flat parts of moving objects pass).
     """
 
     sweep: MVSConfig = field(default_factory=MVSConfig)
@@ -84,7 +85,7 @@ class MVSVideoConfig:
     static_min_agree: int = 2
     static_max_cost: float = 0.3
     static_max_residual: float = 0.03
-    flat_std: float = 0.008
+    flat_std: float = 0.0
 
     def __post_init__(self) -> None:
         if self.min_agree < 1 or self.static_min_agree < 1:
@@ -298,8 +299,10 @@ def video_mvs(frames: np.ndarray, frame_positions: np.ndarray, c2w: np.ndarray, 
         rel_k = torch.linalg.inv(c2w_t[src]) @ c2w_t[i]
         mu = box_mean(ref_k, sc.ncc_radius)
         flat = (box_mean(ref_k * ref_k, sc.ncc_radius) - mu * mu) < cfg.flat_std ** 2
-        for masks, where in ((_resize(static_prob[idx], (h, w), dev), None),
-                             (torch.ones(len(idx), h, w, device=dev), flat)):
+        passes = [(_resize(static_prob[idx], (h, w), dev), None)]
+        if cfg.flat_std > 0:
+            passes.append((torch.ones(len(idx), h, w, device=dev), flat))
+        for masks, where in passes:
             resid, seen_by = photometric_residual(ref_k, srcs_k, masks, rel_k, K.tolist(), filled[k], sc)
             ok = (resid <= cfg.static_max_residual) & (seen_by >= views)
             confirmed[k] |= ok if where is None else ok & where
