@@ -288,7 +288,7 @@ def video_mvs(frames: np.ndarray, frame_positions: np.ndarray, c2w: np.ndarray, 
     # The filled static scene explains a pixel's colour in the sources: static too. On
     # textured pixels only the sources' static pixels count (a slow textured object would
     # match itself); on flat ones, where the flow fails and false alarms repeat in the
-    # neighbouring frames, all count.
+    # neighbouring frames, all count (with flat_std > 0).
     for k, i in enumerate(refs.tolist()):
         src = np.asarray(sources[k], np.int64)
         views = max(2, min(sc.best_k, len(src)))
