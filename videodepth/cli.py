@@ -20,7 +20,7 @@ from wildpose.errors import WildPoseError
 from wildpose.runtime import tune_allocator
 
 from .cvd_config import CVDConfig
-from .options import DEFAULT_COLMAP_POINTS, DEFAULT_DEPTH_RESOLUTION, DEPTH_RESOLUTIONS
+from .options import DEFAULT_COLMAP_POINTS, DEFAULT_DEPTH_INIT, DEFAULT_DEPTH_RESOLUTION, DEPTH_INITS, DEPTH_RESOLUTIONS
 
 if TYPE_CHECKING:
     from .pipeline import DepthStageConfig
@@ -62,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--colmap-points", type=positive_int, default=DEFAULT_COLMAP_POINTS, metavar="N",
                     help="points of the COLMAP export at most, those seen by the most frames first "
                          f"(default: {DEFAULT_COLMAP_POINTS})")
+    ap.add_argument("--init", choices=DEPTH_INITS, default=DEFAULT_DEPTH_INIT,
+                    help="the consistency optimiser's start and prior without --depth-prior: mvs = "
+                         "multi-view stereo from all tracked frames (it also refines the motion "
+                         f"masks), ba = the pose stage's keyframe disparity (default: {DEFAULT_DEPTH_INIT})")
     ap.add_argument("--depth-every", type=positive_int, default=1, metavar="K",
                     help="depth for every K-th tracked frame only; the pose stage still tracks "
                          "all frames, which gives better poses than --stride K (default 1)")
@@ -80,7 +84,7 @@ def depth_config(args) -> DepthStageConfig:
     return DepthStageConfig(cvd=cvd, mesh=args.mesh, mesh_formats=args.mesh_formats,
                             exports=args.export, preview=not args.no_preview,
                             every=args.depth_every, resolution=args.depth_resolution,
-                            colmap_points=args.colmap_points)
+                            colmap_points=args.colmap_points, init=args.init)
 
 
 def _example_scene():
@@ -107,9 +111,12 @@ def _run(args, command: list[str]) -> int:
     every = (f" (1 in {summary['every']} of {summary['pose_frames']} tracked)"
              if summary["every"] > 1 else "")
     mesh = f", {summary['mesh_triangles']} mesh triangles" if args.mesh else ""
+    mvs = summary.get("mvs")
+    stereo = (f", stereo {mvs['mvs_s_per_frame']:.2f} s/frame (peak {mvs['peak_rss_mb']:.0f} MB)"
+              if mvs else "")
     print(f"wp-depth: {summary['frames']} frames{every}, depth {summary['depth_size'][1]}x"
           f"{summary['depth_size'][0]}, {summary['points']} points{mesh}; depth stage "
-          f"{tm['total']:.1f} s (CVD {tm['cvd']:.1f} s), total {time.perf_counter() - t:.1f} s "
+          f"{tm['total']:.1f} s (CVD {tm['cvd']:.1f} s{stereo}), total {time.perf_counter() - t:.1f} s "
           f"-> {out}", file=sys.stderr)
     return 0
 

@@ -125,7 +125,8 @@ def _adam_step(opt: torch.optim.Optimizer, params: list[Tensor], grads: list[Ten
 
 def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Tensor,
                      y_start: Tensor, static: Tensor, gray: Tensor, cfg: CVDConfig,
-                     tick: Callable[[int], None]) -> tuple[Tensor, Tensor, dict]:
+                     tick: Callable[[int], None], prior_weight: Tensor | None = None
+                     ) -> tuple[Tensor, Tensor, dict]:
     """Both stages on one window; returns log disparity, u (both [n, h, w]) and losses."""
     n = y0.shape[0]
     u0 = static.clamp(max=cfg.u_init_max).clamp(1e-3, 1.0)
@@ -140,7 +141,8 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
     pairs = PairTerms(step_flows, c2w, K, static, y_start, st, cfg)
     stats["stage1_elements"] = len(pairs)
     sub = (slice(None), slice(None, None, st), slice(None, None, st))
-    priors = Priors(y0[sub].contiguous(), gray[sub].contiguous(), K / st, cfg)
+    priors = Priors(y0[sub].contiguous(), gray[sub].contiguous(), K / st, cfg,
+                     None if prior_weight is None else prior_weight[sub].contiguous())
     base_full = torch.exp(y_start)
     base = base_full[sub].contiguous()
     med = base_full.flatten(1).median(1).values[:, None, None]
@@ -168,7 +170,7 @@ def _optimize_window(step_flows: list[StepFlows], c2w: Tensor, K: Tensor, y0: Te
 
     # Stage 2: per-pixel log disparity and u; the priors' reference is the stage-1-aligned
     # initialisation (as in MegaSaM), so the scale anchor keeps stage 1's per-frame scales.
-    priors = Priors(y_init, gray, K, cfg)
+    priors = Priors(y_init, gray, K, cfg, prior_weight)
     pairs = PairTerms(step_flows, c2w, K, static, y_init, 1, cfg)
     stats["stage2_elements"] = len(pairs)
     y, u = y_init.clone(), u0.clone()
@@ -202,7 +204,7 @@ def depth_windows(n: int, size: int, overlap: int) -> list[tuple[int, int]]:
 @torch.no_grad()
 def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
                    config: CVDConfig | None = None, flow_provider: FlowProvider | None = None,
-                   progress: Callable[[int], None] | None = None) -> CVDResult:
+                   progress: Callable[[int], None] | None = None, prior_weight=None) -> CVDResult:
     """Consistent per-frame depth for a video with known camera poses.
 
     Args:
@@ -218,6 +220,9 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
         config: :class:`CVDConfig`.
         flow_provider: flow function for the pairs; default :class:`~videodepth.flow.DISFlow`.
         progress: optional callable receiving the number of finished iterations.
+        prior_weight: optional ``[N, h', w']`` per-pixel weight (>= 0, any resolution) of the
+            scale-invariant and gradient terms that hold the initialisation, e.g. the
+            confidence of a stereo start; None = 1 everywhere.
     Returns:
         :class:`CVDResult` at ``(H // 2, W // 2)``.
     Raises:
@@ -264,6 +269,12 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
         disp[k][bad] = np.median(disp[k][~bad])
     y0_all = torch.log(_resize_maps(disp, (h, w), "init_disp")).to(device)
     static_all = _resize_maps(static_prob, (h, w), "static_prob").clamp(0, 1).to(device)
+    pw_all = None
+    if prior_weight is not None:
+        pw = np.asarray(prior_weight, np.float32)
+        if pw.ndim != 3 or pw.shape[0] != n or not np.isfinite(pw).all() or (pw < 0).any():
+            raise InputError(f"prior_weight must be finite, >= 0, [N={n}, h, w], got {pw.shape}")
+        pw_all = _resize_maps(pw, (h, w), "prior_weight").to(device)
     c2w = c2w.to(device)
 
     provider = flow_provider or DISFlow()
@@ -287,7 +298,8 @@ def optimize_depth(frames, c2w, intrinsics, init_disp, static_prob=None,
         y_start = torch.where(done[:, None, None], y_out[s0:s1] / w_out[s0:s1].clamp_min(1e-9),
                               y0_all[s0:s1])
         y, u, wstats = _optimize_window(step_flows, c2w[s0:s1], K, y0_all[s0:s1], y_start,
-                                        static_all[s0:s1], gray[s0:s1], cfg, tick)
+                                        static_all[s0:s1], gray[s0:s1], cfg, tick,
+                                        None if pw_all is None else pw_all[s0:s1])
         # Linear ramps over the overlaps blend consecutive windows in log disparity.
         m = s1 - s0
         ramp = torch.ones(m, device=device)

@@ -172,7 +172,9 @@ class Priors:
 
     SCALES = (1, 2, 4, 8)
 
-    def __init__(self, y0: Tensor, gray: Tensor, K: Tensor, cfg: CVDConfig) -> None:
+    def __init__(self, y0: Tensor, gray: Tensor, K: Tensor, cfg: CVDConfig,
+                 weight: Tensor | None = None) -> None:
+        # weight: optional [n, h, w] per-pixel weight of the si and gradient terms.
         n, h, w = y0.shape
         fx, fy, cx, cy = K.tolist()
         dev = y0.device
@@ -182,7 +184,9 @@ class Priors:
         self.y0 = y0
         self.n0 = self._normals(y0)[0]
         self.relief0 = [self._relief(y0[:, ::k, ::k]) for k in self.SCALES]
-        self.beta = [torch.ones_like(r) for r in self.relief0]
+        self.wk = [None if weight is None else weight[:, ::k, ::k] for k in self.SCALES]
+        self.weight = weight
+        self.beta = [torch.ones_like(r) if wk is None else wk.clone() for r, wk in zip(self.relief0, self.wk)]
         edges = _forward_diff(gray, 2).abs() + _forward_diff(gray, 1).abs()
         alpha = torch.exp(-edges / cfg.edge_sigma)
         alpha[:, -1, :] = 0  # no forward difference on the last row / column
@@ -198,6 +202,8 @@ class Priors:
         """Re-weights the gradient-matching term from the current log disparity ``y``."""
         self.beta = [torch.exp(-self.cfg.grad_beta * (self._relief(y[:, ::k, ::k]) - r0).abs_())
                      .neg_().add_(1) for k, r0 in zip(self.SCALES, self.relief0)]
+        if self.weight is not None:
+            self.beta = [b.mul_(wk) for b, wk in zip(self.beta, self.wk)]
 
     def _normals(self, y: Tensor) -> tuple[list[Tensor], Tensor]:
         # Components of the unit normals (3 x [n, h, w]) and 1 / |m|.
@@ -218,6 +224,8 @@ class Priors:
         grad = g - (1 - cfg.si_scale) * mean
         si = float((g - mean).pow(2).mean() + cfg.si_scale * mean.pow(2).mean())
         grad.mul_(2 * cfg.w_si / count)
+        if self.weight is not None:
+            grad.mul_(self.weight)
         # Multi-scale gradient matching on the subgrids g[::k, ::k] (cost ~ 1/k^2).
         gm = 0.0
         for k, beta in zip(self.SCALES, self.beta):

@@ -5,8 +5,13 @@ Only the standard library is imported here, so that ``wp-depth --help`` needs no
 
 from __future__ import annotations
 
-__all__ = ["DEPTH_RESOLUTIONS", "DEFAULT_DEPTH_RESOLUTION", "DEFAULT_COLMAP_POINTS", "EXPORTS", "MESH_FORMATS"]
+__all__ = ["DEPTH_INITS", "DEFAULT_DEPTH_INIT", "DEPTH_RESOLUTIONS", "DEFAULT_DEPTH_RESOLUTION",
+           "DEFAULT_COLMAP_POINTS", "EXPORTS", "MESH_FORMATS"]
 
+# The consistency optimiser's start and prior when no depth-prior folder is given: multi-view
+# stereo from all tracked frames, or the pose stage's keyframe disparity.
+DEPTH_INITS = ("mvs", "ba")
+DEFAULT_DEPTH_INIT = "mvs"
 # Resolutions of depth.npz and depth/*.png: the optimiser's (half the working one), the
 # working one, or the input frames' pixels.
 DEPTH_RESOLUTIONS = ("half", "working", "input")

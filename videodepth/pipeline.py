@@ -11,25 +11,27 @@ into place only when everything succeeded: a failure (bad input, full disk) leav
 folder as it was, and existing depth outputs are refused unless ``overwrite``.
 
 Resolution: the frames of the working resolution, or of the input's when the pose stage
-upscaled a small input (:func:`depth_stage_frames`); the optimiser works at half of that.
+upscaled a small input (:func:`videodepth.inputs.depth_stage_frames`); the optimiser works at half of that.
 
 Initial disparity: a depth prior from files when given (its scale aligned to the poses by
 the median ratio against the BA disparities of the keyframes, static pixels only: the poses
-define the scale), else the BA disparity of each frame's nearest keyframe, splatted into the
-frame with the poses (z-buffered) and hole-filled from the nearest splatted pixel.
+define the scale); else multi-view stereo from all tracked frames (``init="mvs"``,
+:mod:`videodepth.mvs_stage`), which also weights the prior per pixel and refines the motion
+masks; or (``init="ba"``) the BA disparity of each frame's nearest keyframe, splatted into
+the frame with the poses (z-buffered) and hole-filled from the nearest splatted pixel.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from wildpose.errors import InputError, MissingInputError, OutputExistsError
 from wildpose.io.atomic import atomic_path, atomic_write_text
@@ -42,7 +44,7 @@ from wildpose.pipeline import PoseConfig, run_pose
 from wildpose.runtime import progress_bar
 
 from .colmap import write_colmap
-from .cvd import CVDConfig, align_prior_scale, depth_windows, optimize_depth
+from .cvd import CVDConfig, depth_windows, optimize_depth
 from .export import (
     openexr,
     preview_fps,
@@ -55,18 +57,32 @@ from .export import (
     write_transforms_json,
 )
 from .fusion import FusionConfig, fuse_points, tsdf_mesh
-from .options import DEFAULT_COLMAP_POINTS, DEFAULT_DEPTH_RESOLUTION, DEPTH_RESOLUTIONS, EXPORTS, MESH_FORMATS
+from .inputs import (
+    depth_stage_frames,
+    prior_disparity_maps,
+    propagate_keyframe_disparity,
+    read_frames,
+)
+from .mvs_stage import MVSStageConfig, fusion_uncertainty, mvs_start, write_mvs_npz, write_refined_masks
+from .options import (
+    DEFAULT_COLMAP_POINTS,
+    DEFAULT_DEPTH_INIT,
+    DEFAULT_DEPTH_RESOLUTION,
+    DEPTH_INITS,
+    DEPTH_RESOLUTIONS,
+    EXPORTS,
+    MESH_FORMATS,
+)
 from .upsample import DepthResampler
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DepthStageConfig", "VideoDepthConfig", "run_depth", "run_video_depth",
-           "propagate_keyframe_disparity", "depth_stage_frames", "DEPTH_OUTPUTS"]
+__all__ = ["DepthStageConfig", "VideoDepthConfig", "run_depth", "run_video_depth", "DEPTH_OUTPUTS"]
 
 # Everything the depth stage adds to a pose folder (files and folders).
 DEPTH_OUTPUTS = ("depth.npz", "depth", "points.ply", "mesh.ply", "mesh.obj", "mesh.glb",
                  "sparse", "images", "transforms.json", "nerfstudio_depth", "depth_exr", "preview.mp4",
-                 "depth_run.json")
+                 "depth_run.json", "mvs.npz")
 
 
 @dataclass
@@ -97,6 +113,12 @@ class DepthStageConfig:
         save_init: also store the optimiser's starting depth (``init_depth``) in
             ``depth.npz``, to see what the consistency optimisation changed (the depth
             benchmark scores both).
+        init: the optimiser's start without a depth prior: ``mvs`` (multi-view stereo from
+            the tracked video, :mod:`videodepth.mvs_stage`; also the prior's per-pixel
+            weight, the refined motion masks and fusion's confidence) or ``ba`` (the BA
+            keyframe disparity propagated to the frames). A depth prior folder, when
+            given, is the start whatever this says.
+        mvs: the stereo's settings (:class:`~videodepth.mvs_stage.MVSStageConfig`).
     """
 
     cvd: CVDConfig = field(default_factory=CVDConfig)
@@ -110,8 +132,12 @@ class DepthStageConfig:
     save_init: bool = False
     resolution: str = DEFAULT_DEPTH_RESOLUTION
     colmap_points: int = DEFAULT_COLMAP_POINTS
+    init: str = DEFAULT_DEPTH_INIT
+    mvs: MVSStageConfig = field(default_factory=MVSStageConfig)
 
     def __post_init__(self) -> None:
+        if self.init not in DEPTH_INITS:
+            raise InputError(f"init (--init) must be one of {list(DEPTH_INITS)}, got {self.init!r}")
         if int(self.every) != self.every or self.every < 1:
             raise InputError(f"every (--depth-every) must be a positive integer, got {self.every}")
         bad = [e for e in self.exports if e not in EXPORTS]
@@ -126,157 +152,6 @@ class DepthStageConfig:
         bad = [m for m in self.mesh_formats if m not in MESH_FORMATS]
         if bad:
             raise InputError(f"unknown mesh format(s) {bad}; choose from {list(MESH_FORMATS)}")
-
-
-# ----------------------------------------------------------------------------- inputs
-def propagate_keyframe_disparity(disps: np.ndarray, keyframes: np.ndarray, c2w: np.ndarray,
-                                 intrinsics, positions: np.ndarray | None = None) -> np.ndarray:
-    """Disparity for every frame (or the frames at ``positions``) from the keyframes' (BA)
-    disparity.
-
-    Args:
-        disps: ``[K, h, w]`` keyframe disparity (> 0).
-        keyframes: ``[K]`` positions of the keyframes in 0..N-1.
-        c2w: ``[N, 4, 4]``; intrinsics: ``[4]`` of the ``h x w`` maps.
-        positions: ``[M]`` frames (in 0..N-1) to compute; None for all N.
-    Returns:
-        ``[M, h, w]`` float32: keyframes copied; other frames get the nearest keyframe's
-        points projected in (largest disparity wins), holes filled from the nearest pixel.
-    """
-    k, h, w = disps.shape
-    if k == 0:
-        raise InputError("keyframes.npz holds no keyframe disparity")
-    positions = np.arange(len(c2w)) if positions is None else np.asarray(positions, np.int64)
-    fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
-    out = np.zeros((len(positions), h, w), np.float32)
-    nearest = np.abs(positions[:, None] - np.asarray(keyframes)[None]).argmin(1)
-    for m, i in enumerate(positions.tolist()):
-        kf = int(nearest[m])
-        src = int(keyframes[kf])
-        if src == i:
-            out[m] = disps[kf]
-            continue
-        d = disps[kf].reshape(-1).astype(np.float64)
-        ok = d > 0
-        T = np.linalg.inv(c2w[i]) @ c2w[src]
-        q = (rays[ok] / d[ok, None]) @ T[:3, :3].T + T[:3, 3]
-        front = q[:, 2] > 1e-6
-        q = q[front]
-        pu = np.rint(fx * q[:, 0] / q[:, 2] + cx).astype(np.int64)
-        pv = np.rint(fy * q[:, 1] / q[:, 2] + cy).astype(np.int64)
-        inside = (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h)
-        flat = np.zeros(h * w)
-        np.maximum.at(flat, pv[inside] * w + pu[inside], 1.0 / q[inside, 2])
-        img = flat.reshape(h, w)
-        if not (img > 0).any():  # no overlap at all: fall back to the keyframe's map
-            out[m] = disps[kf]
-            continue
-        _, (iv, iu) = ndimage.distance_transform_edt(img <= 0, return_indices=True)
-        out[m] = img[iv, iu]
-    return out
-
-
-def recorded_source(pose, required: bool = True):
-    """The pose folder's input as run.json records it (path and frame selection), or None
-    when it records none and ``required`` is False."""
-    from wildpose.io.frames import open_source
-
-    spec = pose.run_info.get("input", {})
-    path = spec.get("path")
-    if not path:
-        if not required:
-            return None
-        raise MissingInputError("run.json names no input path; pass the frames to run_depth")
-    if not Path(path).exists():
-        raise MissingInputError(f"the input named in run.json is gone: {path}")
-    sel = spec.get("selection", {})
-    return open_source(path, stride=sel.get("stride", 1), start=sel.get("start", 0),
-                       end=sel.get("end"), max_frames=sel.get("max_frames"), min_frames=0,
-                       fps=spec.get("fps"))
-
-
-def _read_frames(pose, frames, pre, positions: np.ndarray) -> np.ndarray:
-    """Working-resolution frames ``[M, h, w, 3]`` of the pose folder's frames at
-    ``positions``; ``frames``, when given, holds all N of the pose folder's frames."""
-    n = len(pose.frame_indices)
-    if frames is None:
-        source = recorded_source(pose)
-        path = source.path
-        wanted = {int(pose.frame_indices[p]): k for k, p in enumerate(positions)}
-        out = [None] * len(positions)
-        for fr in source:
-            if fr.index in wanted:
-                out[wanted[fr.index]] = pre(fr.rgb)
-        missing = [int(pose.frame_indices[positions[k]]) for k, f in enumerate(out) if f is None]
-        if missing:
-            raise InputError(f"input {path} lacks {len(missing)} frame(s) of the pose folder, "
-                             f"e.g. frame {missing[0]} (pose folder and input do not match)")
-        return np.stack(out)
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-        raise InputError(f"frames must be [N, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
-    if len(frames) != n:
-        raise InputError(f"{len(frames)} frames given but the pose folder has {n} poses")
-    if tuple(frames.shape[1:3]) != tuple(pose.input_size):
-        raise InputError(f"frames are {frames.shape[1]}x{frames.shape[2]} but the pose folder's "
-                         f"input was {pose.input_size[0]}x{pose.input_size[1]}")
-    return np.stack([pre(frames[p]) for p in positions])
-
-
-def depth_stage_frames(rgb: np.ndarray, intrinsics, pre) -> tuple[np.ndarray, np.ndarray]:
-    """Frames and intrinsics for the depth stage: the working frames, brought back to the
-    input's pixel density when the pose stage enlarged the input.
-
-    The pose stage resizes every input to about 384 x 512 pixels, upscaling small videos;
-    upscaled pixels carry no information the input lacks but multiply the optimiser's cost,
-    so the depth stage never works above the input's resolution.
-
-    Args:
-        rgb: ``[N, h, w, 3]`` uint8 working frames; intrinsics: ``[4]`` of them.
-        pre: the pose stage's ``Preprocessor`` (its ``scale`` is working / input).
-    Returns:
-        frames ``[N, h', w', 3]`` uint8 and their intrinsics ``[4]`` (``h' <= h``, ``w' <= w``).
-    """
-    shrink = min(1.0, 1.0 / max(pre.scale.x, pre.scale.y))
-    h, w = rgb.shape[1:3]
-    size = (max(2, round(h * shrink)), max(2, round(w * shrink)))
-    if size == (h, w):
-        return rgb, np.asarray(intrinsics, np.float64)
-    frames = np.stack([cv2.resize(f, size[::-1], interpolation=cv2.INTER_AREA) for f in rgb])
-    return frames, intrinsics_for_size(intrinsics, (h, w), size)
-
-
-def _prior_disparity(folder, scale, pose, pre, ba_init: np.ndarray, positions: np.ndarray
-                     ) -> tuple[np.ndarray, float]:
-    """Depth prior files -> disparity [M, h, w] of the frames at ``positions`` (``ba_init``:
-    theirs) in the poses' scale, and the scale used (from the keyframes)."""
-    from wildpose.io.depth_prior import FileDepthPrior
-
-    needed = pose.frame_indices[np.union1d(pose.keyframe_indices, positions)]
-    source = recorded_source(pose, required=False)  # a TUM prior is matched by its timestamps
-    prior = FileDepthPrior(folder, pre, source=source, scale=scale, frames=needed)
-
-    def disparity(position: int) -> np.ndarray:
-        f = int(pose.frame_indices[position])
-        d = prior.depth_map(f)
-        if d is None:
-            raise InputError(f"depth prior folder {folder} has no map for frame {f}")
-        with np.errstate(divide="ignore"):
-            return np.where(d > 0, 1.0 / np.maximum(d, 1e-12), 0.0).astype(np.float32)
-
-    # The scale comes from the keyframes (they carry the BA disparities), whether or not
-    # they are among the positions; their maps are read again for that, at 1/8 resolution.
-    h8, w8 = ba_init.shape[1:]
-    kf = pose.keyframe_indices
-    low = np.stack([cv2.resize(disparity(k), (w8, h8), interpolation=cv2.INTER_NEAREST) for k in kf])
-    disp = np.stack([disparity(p) for p in positions])
-    s = align_prior_scale(low, pose.keyframe_disps, pose.static_prob[kf])
-    disp *= s
-    # Pixels without a prior take the BA-propagated disparity.
-    fill = np.stack([cv2.resize(b, disp.shape[:0:-1], interpolation=cv2.INTER_LINEAR) for b in ba_init])
-    return np.where(disp > 0, disp, fill), s
 
 
 def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | None = None,
@@ -320,7 +195,7 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
         raise InputError(f"depth for 1 in {cfg.every} of the pose folder's "
                          f"{len(pose.frame_indices)} frames leaves {len(sel)}; the depth stage "
                          "needs at least 2 (lower --depth-every)")
-    rgb = _read_frames(pose, frames, pre, sel)
+    rgb = read_frames(pose, frames, pre, sel)
     n = len(rgb)
     h8, w8 = pose.static_prob.shape[1:]
     K8 = intrinsics_for_size(pose.intrinsics, pose.image_size, (h8, w8))
@@ -329,21 +204,30 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
     prior_scale = None
     init = ba_init
     if depth_prior is not None:
-        init, prior_scale = _prior_disparity(depth_prior, depth_scale, pose, pre, ba_init, sel)
+        init, prior_scale = prior_disparity_maps(depth_prior, depth_scale, pose, pre, ba_init, sel)
     c2w, static_prob, frame_indices = pose.c2w[sel], pose.static_prob[sel], pose.frame_indices[sel]
     t_read = time.perf_counter() - t0
+    mvs = None
+    if depth_prior is None and cfg.init == "mvs":
+        with progress_bar(progress, n, "multi-view stereo", unit="frame") as bar:
+            mvs = mvs_start(pose, lambda p: read_frames(pose, frames, pre, p),
+                            lambda f: depth_stage_frames(f, pose.intrinsics, pre), sel, rgb, ba_init,
+                            cfg.mvs, bar.update)
+        init, static_prob = mvs.result.disparity, mvs.result.static_prob
 
     total = cfg.cvd.stage1_iters + cfg.cvd.stage2_iters
     with progress_bar(progress, total * len(depth_windows(n, cfg.cvd.window, cfg.cvd.overlap)),
               "consistent depth") as bar:
         rgb_d, K_d = depth_stage_frames(rgb, pose.intrinsics, pre)
-        res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cfg.cvd,
-                             progress=bar.update)
+        res = optimize_depth(rgb_d, c2w, K_d, init, static_prob, cfg.cvd, progress=bar.update,
+                             prior_weight=None if mvs is None else mvs.prior_weight)
     depth, unc, Kd = res.depth, res.uncertainty, res.intrinsics
     hd, wd = depth.shape[1:]
     small = np.stack([cv2.resize(f, (wd, hd), interpolation=cv2.INTER_AREA) for f in rgb_d])
     static = np.stack([cv2.resize(p, (wd, hd), interpolation=cv2.INTER_LINEAR)
                        for p in static_prob]) > cfg.static_threshold
+    if mvs is not None:  # fusion and mesh keep what the stereo or the optimiser trusts
+        unc = fusion_uncertainty(unc, mvs.result.confidence, cfg.mvs.fill_trust)
     names = [f"{int(f):06d}" for f in frame_indices]
     out = DepthResampler(pre, (hd, wd), Kd, cfg.resolution)
     depth_out = np.stack([out.depth(d) for d in depth])
@@ -361,10 +245,18 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
                             "13.1 m) and are 0 there; depth.npz holds them", over)
             cloud = fuse_points(depth, small, c2w, Kd, static, unc, cfg.fusion, tracks="colmap" in cfg.exports)
             write_ply_points(tmp / "points.ply", cloud)
+            if mvs is not None:
+                write_mvs_npz(tmp / "mvs.npz", mvs, frame_indices)
+            # The depth frames' masks: the refined ones with the stereo, else the pose
+            # stage's again (a previous run with the stereo may have replaced them).
+            if (folder / "masks").is_dir():
+                shutil.copytree(folder / "masks", tmp / "masks")
+            write_refined_masks(tmp, pre, frame_indices, static_prob, cfg.static_threshold)
             bar.update()
             n_tri = 0
             if cfg.mesh:
-                mesh = tsdf_mesh(depth, small, c2w, Kd, static, cfg.fusion)
+                mesh = tsdf_mesh(depth, small, c2w, Kd, static & (unc <= cfg.fusion.max_uncertainty),
+                                 cfg.fusion)
                 n_tri = len(mesh.triangles)
                 for fmt in cfg.mesh_formats:
                     write_mesh(tmp / f"mesh.{fmt}", mesh)
@@ -399,11 +291,14 @@ def run_depth(pose_dir: str | Path, frames=None, *, depth_prior: str | Path | No
             "frames": n, "every": cfg.every, "pose_frames": len(pose.frame_indices),
             "depth_size": [hd, wd], "intrinsics_depth": Kd.tolist(), "depth_resolution": cfg.resolution,
             "output_depth_size": list(out.size), "intrinsics_output": out.intrinsics.tolist(),
-            "init": "depth prior" if depth_prior is not None else "BA keyframe disparity",
+            "init": "depth prior" if depth_prior is not None else (
+                "multi-view stereo" if mvs is not None else "BA keyframe disparity"),
             "depth_prior": None if depth_prior is None else str(depth_prior),
             "prior_scale_to_poses": prior_scale, "points": len(cloud), "mesh_triangles": n_tri,
             "depth_png_out_of_range": int(over), "cvd": res.stats,
+            "mvs": None if mvs is None else mvs.result.stats,
             "timings_s": {"read": t_read, "cvd": res.stats["total_s"],
+                          "mvs": None if mvs is None else mvs.result.stats["mvs_s"],
                           "fusion_export": time.perf_counter() - t1,
                           "total": time.perf_counter() - t0},
             "config": asdict(cfg),

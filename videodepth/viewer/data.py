@@ -124,7 +124,7 @@ def _frames(folder: Path, pose, width: int) -> np.ndarray | None:
     if all(p.is_file() for p in names):
         return np.stack([cv2.resize(cv2.imread(str(p))[..., ::-1], size, interpolation=cv2.INTER_AREA)
                          for p in names])
-    from videodepth.pipeline import recorded_source
+    from videodepth.inputs import recorded_source
 
     try:
         source = recorded_source(pose, required=False)
