@@ -10,7 +10,7 @@ both ways, the operator starts from the truth plus a smooth random field of
 scored against the truth. Each start size is a separate report: 0.7 cells is a converging
 BA's geometry, 5 cells a new keyframe's or a warm-up's, which the coarse levels of a flow
 method have to recover (a locally normalised image was the best candidate ever measured at
-0.7 and failed at 5; BENCHMARKS.md, sixteenth session). Each report gives
+0.7 and failed at 5; docs/decisions.md). Each report gives
 
 - the median endpoint error and the share of cells more than 1 cell off, on sharp pairs and
   on blurred ones (either frame's variance of the Laplacian under 0.6 of the sequence's
@@ -25,12 +25,12 @@ method have to recover (a locally normalised image was the best candidate ever m
 The truth itself is about 1 % long. Warped through the HoloLens poses and sensor depth,
 sharp pairs agree best with each other when fx and fy are 0.99 of ``K.txt``'s (mean
 photometric error 8.43 against 8.69 grey levels over the video, and 0.99 wins in each third
-of it; BENCHMARKS.md, twenty-first session). So a flow that matches the images shows a
+of it). So a flow that matches the images shows a
 bias of about -0.9 % at ``--truth-focal-scale 1`` and near 0 at 0.99. The tracker is not
 held back by that 1 %: run with the scaled focal lengths, hololens-000 was no better.
 
 It measures the flow alone, which is what limits the tracker on this sequence
-(BENCHMARKS.md, fourteenth and fifteenth sessions), in a minute instead of a full run.
+(docs/decisions.md), in a minute instead of a full run.
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def flow_bias(target: np.ndarray, truth: np.ndarray, grid: np.ndarray, weight: n
 
     Unlike the endpoint error this is the structured part the BA cannot average away: a
     constant -1 % shortens every rotation and translation it is fitted to (random error of
-    0.3 cells costs under a millimetre; BENCHMARKS.md, fourteenth session)."""
+    0.3 cells costs under a millimetre)."""
     flow = truth - grid
     length = np.sqrt((flow ** 2).sum(-1))
     along = ((target - truth) * flow).sum(-1) / np.maximum(length, 1e-6)

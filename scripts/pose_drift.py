@@ -13,7 +13,7 @@ a step, and the median error in the direction of travel
 (:func:`eval.metrics.trajectory.drift_profile`). A ratio that steps from one window to the
 next is scale drift; a direction 60-110 degrees off over many steps is a solution in the
 wrong basin (hololens-000 tracked from frame 45 before the warm-up deferred the keyframes
-its corners do not place; BENCHMARKS.md, seventeenth session).
+its corners do not place; docs/decisions.md).
 
 With ``--depth DIR`` (true depth maps, one file per input frame in sorted order, in
 ``--depth-units`` per metre: by default 1000 for .png, 1 for .npy / .npz) it adds the depth
@@ -21,7 +21,7 @@ scale of the window's keyframes (:func:`eval.metrics.depth.keyframe_depth_scale`
 the trajectory's Sim(3) scale): 1 where their depth maps agree with the aligned
 trajectory. A window whose length ratio and depth scale step together has a map whose
 depth drifted (hololens-000's blurred turn 130-145: the keyframes' depth stayed at the
-map's old value while the true depth halved; BENCHMARKS.md, eighteenth session).
+map's old value while the true depth halved).
 """
 
 from __future__ import annotations

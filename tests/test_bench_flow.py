@@ -57,8 +57,8 @@ def test_flow_bias_is_the_relative_error_along_the_true_flow():
 
 def test_the_ground_truth_flow_is_about_one_percent_long(shared_data):
     # Scaled to 0.99 of K.txt's focal lengths, the truth sits closer to DIS's flow, and its
-    # confidence-weighted bias shrinks by about that 1 % (BENCHMARKS.md, twenty-first
-    # session: the scaled truth also explains the images better).
+    # confidence-weighted bias shrinks by about that 1 % (the scaled
+    # truth also explains the images better).
     if not (shared_data / "hololens-000").is_dir():
         pytest.skip("hololens-000 not in the shared data")
     bf = load_script("bench_flow")
@@ -74,7 +74,7 @@ def test_full_resolution_flow_is_closer_to_the_truth_near_convergence(shared_dat
     # Started from the truth, as a converged BA offers it, DIS at the working resolution
     # refines the fast turn's pairs better than at half (frames 180-200: 0.18 -> 0.16 cells
     # median on sharp pairs, 0.36 -> 0.33 on blurred ones); the tracker then does better on
-    # every bench (BENCHMARKS.md, twenty-first session).
+    # every bench (docs/decisions.md, `--flow-resolution`).
     if not (shared_data / "hololens-000").is_dir():
         pytest.skip("hololens-000 not in the shared data")
     bf = load_script("bench_flow")

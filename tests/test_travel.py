@@ -63,8 +63,8 @@ def test_the_global_bas_of_a_forward_camera_use_less_damping():
 
 def test_kitti_is_tracked_as_forward_motion(shared_data):
     # KITTI 06's first 51 frames: every global BA runs at a tenth of the damping (over nine
-    # draws of the focal length, median ATE 0.60 -> 0.47 m; BENCHMARKS.md, twentieth
-    # session), and the flow is computed at full resolution (twenty-third session).
+    # draws of the focal length, median ATE 0.60 -> 0.47 m), and the flow is computed at full resolution
+    # (docs/decisions.md).
     from eval.datasets import kitti
     from eval.metrics.trajectory import ate
     from wildpose.io import Calibration, open_source
