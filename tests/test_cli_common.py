@@ -96,7 +96,8 @@ def test_every_console_script_reaches_its_command(monkeypatch, capsys):
         assert capsys.readouterr().out.startswith(prog)
 
 
-@pytest.mark.parametrize("module", ["wildpose.cli.pose", "videodepth.cli", "wildpose.cli.synth", "eval.cli"])
+@pytest.mark.parametrize("module", ["wildpose.cli.pose", "videodepth.cli", "wildpose.cli.synth", "eval.cli",
+                                    "wildpose.cli.train", "videodepth.batch.cli", "videodepth.viewer.cli"])
 def test_help_loads_no_heavy_module(module):
     """--help and argument errors come before torch, OpenCV, SciPy, Matplotlib or Open3D load."""
     import subprocess

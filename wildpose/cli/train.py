@@ -27,14 +27,12 @@ import json
 import sys
 from pathlib import Path
 
-import torch
-
 from wildpose import __version__
 from wildpose.cli.common import HelpFormatter, at_least_two, non_negative_int, positive_float, positive_int, run_command
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from wildpose.train import STAGES, TrainConfig
+    from wildpose.train.config import STAGES, TrainConfig
 
     d = TrainConfig()
     p = argparse.ArgumentParser(prog="wp-train", description=__doc__.split("\n\n")[0],
@@ -70,8 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "configuration (for smoke runs with a tiny backbone)")
     p.add_argument("--workers", type=non_negative_int, default=d.workers,
                    help="processes that make clips ahead of the optimiser (0: in this one)")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
-                   help="torch device")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -79,10 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
 
     def body() -> int:
+        import torch
+
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
         from wildpose.errors import InputError
         from wildpose.nets import WildPoseConfig, WildPoseNet
         from wildpose.nets.checkpoint import load_mast3r_backbone, load_wildpose_checkpoint, note_backbone_choice
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             net = init.net
         else:
             net = WildPoseNet(WildPoseConfig() if args.net_size == "full" else WildPoseConfig.tiny())
-        metrics = train(net, backbone, source, args.out, cfg, device=args.device,
+        metrics = train(net, backbone, source, args.out, cfg, device=device,
                         resume=args.resume, progress=not args.quiet)
         out = Path(args.out)
         print(json.dumps({"out": str(out), "weights": str(out / "wildpose.pth"), **metrics}))

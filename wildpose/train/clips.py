@@ -38,29 +38,10 @@ from ..io.frames import nearest_timestamps, read_tum_listing
 from ..io.intrinsics import crop_intrinsics, parse_intrinsics, resize_intrinsics
 from ..io.outputs import read_tum
 from ..tracker.edges import frame_distance
+from .config import ClipConfig
 
-__all__ = ["RawClip", "Clip", "ClipConfig", "SynthClips", "FolderClips", "sample_frames",
+__all__ = ["RawClip", "Clip", "SynthClips", "FolderClips", "sample_frames",
            "prepare_clip", "make_clip", "ClipFeed"]
-
-
-@dataclass
-class ClipConfig:
-    """How clips are drawn and shaped."""
-
-    frames: int = 7
-    """Frames per clip (the paper's and DROID-SLAM's 7)."""
-    flow_range: tuple[float, float] = (8.0, 96.0)
-    """Mean flow between neighbouring clip frames, in pixels at 512 px image width (the
-    paper's range at 384x512), scaled to the training width."""
-    max_gap: int = 8
-    """Largest step between neighbouring clip frames, in source frames."""
-    size: tuple[int, int] = (384, 512)
-    """Training image (height, width); multiples of 16 (the backbone's patch)."""
-    max_zoom: float = 0.25
-    """Centre zoom 2 ** U(0, max_zoom) on top of the scale that fills ``size``."""
-    augment: bool = True
-    """Colour jitter (brightness, contrast, saturation, hue; one draw per clip),
-    greyscale with probability 0.1, Gaussian blur with probability 0.1 (all off: zoom too)."""
 
 
 @dataclass

@@ -25,7 +25,7 @@ import logging
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import torch
@@ -36,77 +36,14 @@ from ..frontend.learned import LearnedFrontendConfig, learned_frontend
 from ..io.atomic import atomic_open, atomic_write_text
 from ..nets import MASt3RBackbone, WildPoseConfig, WildPoseNet, save_checkpoint
 from ..runtime import progress_bar
-from .clips import ClipConfig, ClipFeed, make_clip
+from .clips import ClipFeed, make_clip
+from .config import TrainConfig
 from .losses import flow_loss, iteration_weights, mask_loss, pose_loss, residual_loss
-from .unroll import GraphConfig, clip_graph, unroll
+from .unroll import clip_graph, unroll
 
-__all__ = ["Stage", "STAGES", "TrainConfig", "train", "clip_loss", "validate", "run_net_config"]
+__all__ = ["train", "clip_loss", "validate", "run_net_config"]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Stage:
-    """What one curriculum stage trains and how."""
-
-    trains: tuple[str, ...]
-    """Top-level modules of :class:`WildPoseNet` that get gradients."""
-    mask_mode: str
-    """See :data:`wildpose.train.unroll.MASK_MODES`."""
-    lr: float
-    batch: int
-    dynamic: tuple[int, int]
-    """Moving objects per synthetic sequence (min, max)."""
-    flow_losses: bool
-    """Flow and residual losses on (stages 1-2) or off (stage 3)."""
-
-
-OPERATOR = ("fnet", "cnet", "update")
-STAGES = {
-    "static": Stage(OPERATOR, "none", 1.5e-3, 3, (0, 0), True),
-    "dynamic": Stage(OPERATOR, "annotated", 1e-4, 3, (0, 4), True),
-    "mask": Stage(("motion_mask_detector",), "predicted", 5e-3, 8, (1, 4), False),
-}
-
-
-@dataclass
-class TrainConfig:
-    """A training run. ``lr`` and ``batch`` of None take the stage's paper values."""
-
-    stage: str = "static"
-    steps: int = 1000
-    lr: float | None = None
-    batch: int | None = None
-    """Clips per optimiser step (their gradients are accumulated)."""
-    iters: int = 15
-    gamma: float = 0.9
-    w_pose: float = 10.0
-    """Loss weights: DROID-SLAM's (pose 10, residual 0.01, flow 0.05); the paper gives none.
-    DROID's pose term sums |tau| + |phi|; the paper's averages them (:func:`pose_loss`),
-    half of DROID's at the same weight."""
-    w_residual: float = 0.01
-    w_flow: float = 0.05
-    w_mask: float = 1.0
-    """Weight of the mask BCE in the last stage (our choice: the paper gives none)."""
-    clip_grad: float = 2.5
-    seed: int = 0
-    workers: int = 0
-    """Processes that make clips ahead of the optimiser (0: made in this process)."""
-    checkpoint: bool = True
-    """Recompute the update network's activations in the backward pass (the same
-    gradients; see :class:`~wildpose.frontend.learned.LearnedFrontendConfig`)."""
-    save_every: int = 500
-    val_clips: int = 0
-    """Held-out clips (drawn from the same source, never trained on, not augmented) scored
-    before training, every ``val_every`` steps and at the end (0: none)."""
-    val_every: int = 500
-    clip: ClipConfig = field(default_factory=ClipConfig)
-    graph: GraphConfig = field(default_factory=GraphConfig)
-
-    def stage_def(self) -> Stage:
-        if self.stage not in STAGES:
-            raise InputError(f"unknown training stage {self.stage!r}; choose {list(STAGES)}")
-        return STAGES[self.stage]
 
 
 def clip_loss(operator, masker, clip, cfg: TrainConfig) -> tuple[torch.Tensor, dict]:

@@ -20,23 +20,13 @@ from ..contracts import MotionMasker, UpdateOperator
 from ..geometry.projective import projective_transform
 from ..tracker.edges import frame_distance
 from .clips import Clip
+from .config import GraphConfig
 
-__all__ = ["GraphConfig", "clip_graph", "Unrolled", "unroll", "MASK_MODES"]
+__all__ = ["clip_graph", "Unrolled", "unroll", "MASK_MODES"]
 
 MASK_MODES = ("none", "annotated", "predicted")
 """What multiplies the BA confidence: nothing (static pre-training), the annotated masks
 (stage 2), or the detector's masks (stage 3)."""
-
-
-@dataclass
-class GraphConfig:
-    """The clip's frame graph: every pair within ``radius`` frames, then further pairs whose
-    ground-truth frame distance (1/8-res pixels) is under ``thresh``, closest first, up to
-    ``max_edges`` directed edges."""
-
-    radius: int = 2
-    thresh: float = 16.0
-    max_edges: int = 24
 
 
 def clip_graph(clip: Clip, config: GraphConfig | None = None) -> tuple[Tensor, Tensor]:
