@@ -49,18 +49,22 @@ def damp(H: Tensor, lm: float, ep: float) -> Tensor:
 
 
 def solve_dense(H: Tensor, b: Tensor) -> Tensor:
-    """Solve the SPD system H x = b by Cholesky (differentiable)."""
+    """Solve the SPD system H x = b by Cholesky (differentiable); b is [n] or [n, m]."""
+    B = b[:, None] if b.dim() == 1 else b
     L, info = torch.linalg.cholesky_ex(H)
     if int(info) != 0:
         # Numerically indefinite (e.g. an unobserved pose with no damping): fall back to a
         # least-squares solve rather than returning garbage.
-        return torch.linalg.lstsq(H, b[:, None]).solution[:, 0]
-    return torch.cholesky_solve(b[:, None], L)[:, 0]
+        x = torch.linalg.lstsq(H, B).solution
+    else:
+        x = torch.cholesky_solve(B, L)
+    return x[:, 0] if b.dim() == 1 else x
 
 
 def solve_sparse(num_vars: int, rows: Tensor, cols: Tensor, blocks: Tensor, b: Tensor,
                  lm: float, ep: float) -> Tensor:
-    """Assemble the block system with scipy.sparse, damp it and solve with SuperLU."""
+    """Assemble the block system with scipy.sparse, damp it and solve with SuperLU; b is
+    [n] or [n, m]."""
     if blocks.requires_grad:
         raise InputError("the sparse BA solver does not propagate gradients; use the dense "
                          "solver (BAConfig.solver='dense') for training")

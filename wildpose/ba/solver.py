@@ -16,17 +16,19 @@ from the returned poses and disparities back to targets, weights, damping and th
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from ..errors import InputError
 from ..geometry.lie import se3_exp, se3_mul
-from ..geometry.projective import projective_transform
+from ..geometry.projective import perturb_intrinsics, projective_transform
+from .intrinsics import IntrinsicsBAConfig, IntrinsicsPosterior, edge_intrinsics_terms, solve_with_intrinsics
 from .linear import damp, scatter_blocks_dense, scatter_vectors, solve_dense, solve_sparse
 from .robust import robust_weights
 
-__all__ = ["BAConfig", "bundle_adjust"]
+__all__ = ["BAConfig", "bundle_adjust", "bundle_adjust_intrinsics", "CalibratedBA"]
 
 
 @dataclass
@@ -142,9 +144,49 @@ def bundle_adjust(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Ten
     order, groups = _edge_groups(ii, poses.shape[0])
     ii, jj, targets, weights = ii[order], jj[order], targets[order], weights[order]
     for _ in range(cfg.iterations):
-        poses, disps = _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii,
-                                          jj, groups, t0, prior, prior_mask, motion_only, cfg)
+        poses, disps, _ = _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii,
+                                             jj, groups, t0, prior, prior_mask, motion_only, cfg)
     return poses, disps
+
+
+class CalibratedBA(NamedTuple):
+    """Result of :func:`bundle_adjust_intrinsics`: poses [N, 7], disps [N, h, w], intrinsics
+    [4] and the intrinsics variables' :class:`~wildpose.ba.intrinsics.IntrinsicsPosterior`
+    at the last step."""
+
+    poses: Tensor
+    disps: Tensor
+    intrinsics: Tensor
+    posterior: IntrinsicsPosterior | None
+
+
+def bundle_adjust_intrinsics(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
+                             weights: Tensor, eta: Tensor, ii: Tensor, jj: Tensor, *, t0: int = 1,
+                             prior: Tensor | None = None, prior_mask: Tensor | None = None,
+                             config: BAConfig | None = None,
+                             calib: IntrinsicsBAConfig | None = None) -> CalibratedBA:
+    """:func:`bundle_adjust` with the intrinsics [4], shared by all keyframes, as variables
+    too (``calib.variables``: the focal length, or the focal length and principal point).
+    Not differentiable through the intrinsics' update (inference only)."""
+    cfg, kcfg = config or BAConfig(), calib or IntrinsicsBAConfig()
+    if intrinsics.dim() != 1:
+        raise InputError("bundle_adjust_intrinsics: the intrinsics are shared, give them as [4]")
+    if kcfg.variables not in (1, 3):
+        raise InputError(f"bundle_adjust_intrinsics: variables must be 1 or 3, got {kcfg.variables}")
+    _validate(poses, disps, intrinsics, targets, weights, eta, ii, jj, prior, prior_mask)
+    ii, jj = ii.long(), jj.long()
+    if prior is not None and prior_mask is None:
+        prior_mask = prior > 0
+    if cfg.damping_scale != 1.0:
+        eta = eta * cfg.damping_scale
+    order, groups = _edge_groups(ii, poses.shape[0])
+    ii, jj, targets, weights = ii[order], jj[order], targets[order], weights[order]
+    posterior = None
+    for _ in range(cfg.iterations):
+        poses, disps, (intrinsics, posterior) = _gauss_newton_step(
+            poses, disps, intrinsics, targets, weights, eta, ii, jj, groups, t0, prior,
+            prior_mask, False, cfg, kcfg)
+    return CalibratedBA(poses, disps, intrinsics, posterior)
 
 
 def _sum_xy(x: Tensor, dim: int = -1) -> Tensor:
@@ -182,15 +224,18 @@ def _chunks(ne: int, hw: int) -> list[slice]:
     return [slice(s, min(s + size, ne)) for s in range(0, ne, size)] or [slice(0, 0)]
 
 
-def _linearise(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, cfg: BAConfig):
+def _linearise(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, cfg: BAConfig,
+               kvars: int = 0):
     """Per-edge terms of the normal equations for a chunk of edges: Hjj [E, 6, 6], vj [E, 6],
     the adjoints [E, 6, 6] that give the i-blocks (Ji = -Jj adj), and, unless motion_only
     (then None), the disparity terms Ce, ge [E, hw] and the coupling Bj [E, 6, hw] of the
-    target pose with the source disparities."""
+    target pose with the source disparities; with ``kvars`` intrinsics variables also their
+    terms (:func:`~wildpose.ba.intrinsics.edge_intrinsics_terms`), the weighted squared
+    residual and the number of weighted measurements (else None)."""
     ne = ii.shape[0]
     hw = disps.shape[1] * disps.shape[2]
     proj = projective_transform(poses, disps, intrinsics, ii, jj, jacobians=True,
-                                min_depth=cfg.min_depth)
+                                min_depth=cfg.min_depth, intrinsics_vars=kvars)
     r = targets - proj.coords  # [E, h, w, 2]
     wt = weights * proj.valid[..., None] * cfg.weight_scale
     if cfg.robust != "none":
@@ -204,13 +249,17 @@ def _linearise(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, 
     Hjj = wJj @ Jj.transpose(1, 2)
     vj = (wJj @ r)[..., 0]
     if motion_only:
-        return Hjj, vj, proj.adj, None, None, None
+        return Hjj, vj, proj.adj, None, None, None, None
     Jd = proj.Jd.reshape(ne, 1, 2 * hw)
     wJd = wt * Jd
     Ce = _sum_xy((wJd * Jd).reshape(ne, 2, hw), dim=1)
     ge = _sum_xy((wJd * r.reshape(ne, 1, 2 * hw)).reshape(ne, 2, hw), dim=1)
     Bj = _sum_xy((wJj * Jd).reshape(ne, 6, 2, hw), dim=2)
-    return Hjj, vj, proj.adj, Ce, ge, Bj
+    extra = None
+    if kvars:
+        terms = edge_intrinsics_terms(proj.Jk.reshape(ne, kvars, 2 * hw), wt, r, wJj, Jd)
+        extra = (*terms, (wt[:, 0] * r[..., 0] ** 2).sum(), (wt > 0).sum())
+    return Hjj, vj, proj.adj, Ce, ge, Bj, extra
 
 
 def _joined(parts: tuple) -> Tensor | None:
@@ -218,9 +267,20 @@ def _joined(parts: tuple) -> Tensor | None:
         return None
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
+
+def _joined_intrinsics(parts: tuple):
+    """The chunks' intrinsics terms joined: Hkk [k, k] and vk [k] summed over edges, Hjk and
+    Bk per edge, the weighted squared residual and the measurement count summed."""
+    Hkk, vk, Hjk, Bk, cost, count = zip(*parts)
+    return (sum(h.sum(0) for h in Hkk), sum(v.sum(0) for v in vk), torch.cat(Hjk), torch.cat(Bk),
+            float(sum(cost)), int(sum(count)))
+
 def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, groups, t0,
-                       prior, prior_mask, motion_only, cfg: BAConfig):
-    """One damped Gauss-Newton step; edges come ordered as :func:`_edge_groups` says."""
+                       prior, prior_mask, motion_only, cfg: BAConfig,
+                       kcfg: IntrinsicsBAConfig | None = None):
+    """One damped Gauss-Newton step; edges come ordered as :func:`_edge_groups` says. With
+    ``kcfg``, the intrinsics are variables too; returns (poses, disps, None) or (poses,
+    disps, (intrinsics, posterior))."""
     n, h, w = disps.shape
     hw = h * w
     ne = ii.shape[0]
@@ -236,9 +296,13 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
     pvar = torch.full((n,), -1, dtype=torch.long, device=dev)
     pvar[pose_ids] = torch.arange(num_p, device=dev)
 
+    kvars = kcfg.variables if kcfg is not None else 0
     lin = [_linearise(poses, disps, intrinsics, targets[c], weights[c], ii[c], jj[c],
-                      motion_only, cfg) for c in _chunks(ne, hw)]
-    Hjj, vj, adj, Ce, ge, Bj = (_joined(parts) for parts in zip(*lin))
+                      motion_only, cfg, kvars) for c in _chunks(ne, hw)]
+    Hjj, vj, adj, Ce, ge, Bj = (_joined(parts) for parts in list(zip(*lin))[:6])
+    if kvars:
+        Hkk, vk, Hjk, Bk, cost, count = _joined_intrinsics([part[6] for part in lin])
+        kidx, kblk = [pvar[jj], pvar[ii]], [Hjk, -adj.transpose(1, 2) @ Hjk]
     adjT = adj.transpose(1, 2)  # Ji = -Jj adj, so every i-block follows from the j-block per edge.
     Hij = -adjT @ Hjj
     Hii = -Hij @ adj
@@ -281,7 +345,16 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
             blocks.append(-S)
             vidx.append(bpose.reshape(-1))
             vvec.append(-(B @ (Q * g)[..., None]).reshape(-1, 6))
-            eliminated.append((frames, bpose, B, Q, g))
+            Bkf = None
+            if kvars:
+                # The intrinsics couple with every disparity frame: their Schur terms.
+                Bkf = Bk[edges].reshape(nf, c, kvars, hw).sum(1)
+                BkQ = Bkf * Q[:, None]
+                kidx.append(bpose.reshape(-1))
+                kblk.append(-(B @ BkQ.transpose(1, 2)).reshape(-1, 6, kvars))
+                Hkk = Hkk - (BkQ @ Bkf.transpose(1, 2)).sum(0)
+                vk = vk - (BkQ * g[:, None]).sum((0, 2))
+            eliminated.append((frames, bpose, B, Q, g, Bkf))
 
     rows, cols, blocks = torch.cat(rows), torch.cat(cols), torch.cat(blocks)
     vidx, vvec = torch.cat(vidx), torch.cat(vvec)
@@ -292,13 +365,30 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
 
     use_sparse = cfg.solver == "sparse" or (
         cfg.solver == "auto" and num_p > cfg.sparse_min_poses and not blocks.requires_grad)
-    if num_p == 0:
-        dx = b.new_zeros(0)
-    elif use_sparse:
-        dx = solve_sparse(num_p, rows, cols, blocks, b, cfg.lm, cfg.ep)
+    if use_sparse:
+        def solve(rhs, lm=cfg.lm, ep=cfg.ep):
+            return solve_sparse(num_p, rows, cols, blocks, rhs, lm, ep)
     else:
-        H = scatter_blocks_dense(num_p, rows, cols, blocks)
-        dx = solve_dense(damp(H, cfg.lm, cfg.ep), b)
+        H = scatter_blocks_dense(num_p, rows, cols, blocks) if num_p else None
+
+        def solve(rhs, lm=cfg.lm, ep=cfg.ep):
+            if lm == cfg.lm and ep == cfg.ep:
+                return solve_dense(damp(H, lm, ep), rhs)
+            return solve_dense(damp(H.double(), lm, ep), rhs.double())
+    dk = None
+    if kvars:
+        kidx, kblk = torch.cat(kidx), torch.cat(kblk)
+        okk = kidx >= 0
+        Hpk = kblk.new_zeros(num_p, 6, kvars).index_add(0, kidx[okk], kblk[okk]).reshape(-1, kvars)
+        sigma2 = cost / max(count - 6 * num_p - kvars, 1)
+        def solve_light(rhs):
+            return solve(rhs, kcfg.information_lm, 0.0)
+
+        dx, dk, posterior = solve_with_intrinsics(solve, solve_light, b, Hpk, Hkk, vk, sigma2, kcfg)
+    elif num_p == 0:
+        dx = b.new_zeros(0)
+    else:
+        dx = solve(b)
     dx = dx.reshape(num_p, 6)
 
     new_poses = poses
@@ -306,14 +396,19 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
         updated = se3_mul(se3_exp(dx), poses[pose_ids])
         new_poses = poses.index_copy(0, pose_ids, updated)
     if motion_only:
-        return new_poses, disps
+        return new_poses, disps, None
 
-    # Back-substitution: dz = Q (g - B^T dx) per disparity frame.
+    # Back-substitution: dz = Q (g - B^T dx - Bk^T dk) per disparity frame.
     dxp = torch.cat([dx, dx.new_zeros(1, 6)])  # fixed poses (-1) -> zero
     new_disps = disps
-    for frames, bpose, B, Q, g in eliminated:
-        dz = Q * (g - (dxp[bpose].reshape(len(frames), 1, -1) @ B)[:, 0])
+    for frames, bpose, B, Q, g, Bkf in eliminated:
+        rhs = g - (dxp[bpose].reshape(len(frames), 1, -1) @ B)[:, 0]
+        if Bkf is not None:
+            rhs = rhs - (dk @ Bkf)
+        dz = Q * rhs
         new_d = (disps[frames] + dz.reshape(-1, h, w)).clamp(min=cfg.min_disp)
         new_disps = new_disps.index_copy(0, frames, new_d)
-    return new_poses, new_disps
+    if kvars:
+        return new_poses, new_disps, (perturb_intrinsics(intrinsics, dk), posterior)
+    return new_poses, new_disps, None
 

@@ -20,7 +20,21 @@ from torch import Tensor
 from .lie import quat_to_matrix, se3_adjoint, se3_inv, se3_mul
 
 __all__ = ["pixel_grid", "pixel_rays", "backproject", "project", "Projection",
-           "projective_transform", "induced_flow"]
+           "projective_transform", "induced_flow", "INTRINSICS_VARIABLES", "perturb_intrinsics"]
+
+INTRINSICS_VARIABLES = ("log_focal", "cx", "cy")
+"""The intrinsics variables of :func:`projective_transform`'s ``Jk``, in order: the log of a
+common scale of fx and fy (their ratio kept: square pixels stay square), then the principal
+point in pixels. A Jacobian over the first k of them has k rows."""
+
+
+def perturb_intrinsics(intrinsics: Tensor, dk: Tensor) -> Tensor:
+    """Intrinsics [4] moved by the first ``len(dk)`` :data:`INTRINSICS_VARIABLES`."""
+    scale = torch.exp(dk[0])
+    out = torch.stack([intrinsics[0] * scale, intrinsics[1] * scale, intrinsics[2], intrinsics[3]])
+    if dk.numel() > 1:
+        out = out + torch.cat([dk.new_zeros(2), dk[1:3]])
+    return out
 
 
 def pixel_grid(h: int, w: int, dtype=torch.float32, device=None) -> Tensor:
@@ -77,6 +91,8 @@ class Projection(NamedTuple):
     adj:    [E, 6, 6] adjoint of G_ij = G_j G_i^-1. The Jacobian for pose i is
             ``Ji = -Jj adj`` (property :attr:`Ji`); BA uses the identity blockwise instead
             of forming Ji per pixel.
+    Jk:     [E, k, 2, h, w] d coords / d intrinsics variables shared by both frames (see
+            :data:`INTRINSICS_VARIABLES`), when asked for; else None.
     """
 
     coords: Tensor
@@ -84,6 +100,7 @@ class Projection(NamedTuple):
     Jj: Tensor | None = None
     Jd: Tensor | None = None
     adj: Tensor | None = None
+    Jk: Tensor | None = None
 
     @property
     def Ji(self) -> Tensor:
@@ -93,7 +110,7 @@ class Projection(NamedTuple):
 
 def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
                          jj: Tensor, jacobians: bool = False,
-                         min_depth: float = 0.2) -> Projection:
+                         min_depth: float = 0.2, intrinsics_vars: int = 0) -> Projection:
     """Map every pixel of keyframe ii[e] into keyframe jj[e].
 
     Args:
@@ -104,6 +121,9 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
         jacobians: also return the analytic Jacobians.
         min_depth: a point is valid when its depth in j, relative to its depth in i (the
             third homogeneous coordinate, scale free), exceeds this; DROID-SLAM's test.
+        intrinsics_vars: with ``jacobians``, also the Jacobian ``Jk`` by the first this many
+            :data:`INTRINSICS_VARIABLES` (0, 1 or 3) of ``intrinsics`` [4], which both
+            frames share.
 
     Returns:
         :class:`Projection`.
@@ -116,7 +136,8 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
     d = disps[ii].reshape(e, 1, h * w)
     R = quat_to_matrix(Gij[:, 3:7])
     t = Gij[:, :3, None]  # [E, 3, 1]
-    Xj = R @ pixel_rays(h, w, Ki) + t * d  # [E, 3, hw]
+    rays = pixel_rays(h, w, Ki)
+    Xj = R @ rays + t * d  # [E, 3, hw]
     fx, fy, cx, cy = [c.reshape(-1, 1) for c in Kj.unbind(-1)]
     X, Y, Z = Xj.unbind(1)
     valid = (Z > min_depth).reshape(e, h, w)
@@ -135,7 +156,27 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
                       fx + fxx * x, fyy * x, -fx * y, fy * x], dim=1).reshape(e, 6, 2, h, w)
     tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
     Jd = torch.stack([(fx * tx - fxx * tz) * iz, (fy * ty - fyy * tz) * iz], dim=1)
-    return Projection(coords, valid, Jj, Jd.reshape(e, 2, h, w), se3_adjoint(Gij))
+    Jk = _intrinsics_jacobian(R, rays, x, y, iz, fx, fy, intrinsics_vars).reshape(
+        e, intrinsics_vars, 2, h, w) if intrinsics_vars else None
+    return Projection(coords, valid, Jj, Jd.reshape(e, 2, h, w), se3_adjoint(Gij), Jk)
+
+
+def _intrinsics_jacobian(R, rays, x, y, iz, fx, fy, count: int) -> Tensor:
+    """d coords / d intrinsics variables [E, count, 2, hw]. A variable moves the ray of the
+    source pixel (by dr, so X_j by R dr) and, for the focal scale and the principal point,
+    the projection in j directly: d coords = (direct) + f * (dX - x dZ, dY - y dZ) / Z."""
+    def through_ray(dX):  # dX [E, 3, hw] (or broadcastable): the effect of moving X_j
+        return torch.stack([fx * (dX[:, 0] - x * dX[:, 2]) * iz, fy * (dX[:, 1] - y * dX[:, 2]) * iz], 1)
+
+    # log focal: the ray's (x, y) shrink as f grows, dr = -(rx, ry, 0); the projection scales.
+    dr = torch.cat([-rays[:, :2], torch.zeros_like(rays[:, 2:])], 1)
+    cols = [through_ray(R @ dr) + torch.stack([fx * x, fy * y], 1)]
+    if count > 1:
+        one = torch.ones_like(x)
+        # cx: dr = (-1/fx, 0, 0), direct du = 1; cy: dr = (0, -1/fy, 0), direct dv = 1.
+        cols.append(through_ray(-R[:, :, 0:1] / fx[:, :, None]) + torch.stack([one, 0 * one], 1))
+        cols.append(through_ray(-R[:, :, 1:2] / fy[:, :, None]) + torch.stack([0 * one, one], 1))
+    return torch.stack(cols, 1)
 
 
 def induced_flow(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
