@@ -7,7 +7,7 @@ import platform
 import shlex
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from . import __version__
+from .ba import IntrinsicsBAConfig
 from .contracts import DepthPrior, MotionMasker, UpdateOperator
 from .errors import InputError
 from .frontend.classical import DISConfig, DISFlowOperator, MaskConfig, ResidualMotionMasker
@@ -30,7 +31,9 @@ from .io import (
     write_pose_outputs,
 )
 from .io.config import config_from_mapping
+from .io.intrinsics import AutoIntrinsics, auto_intrinsics, centred_calibration, input_intrinsics
 from .runtime import check_device, logs_above_bars, progress_bar
+from .tracker.calibration import CornerViews, StartConfig, estimate_start, focal_for_fov, fov_for_focal
 from .tracker.config import TrackerConfig
 from .tracker.tracker import Tracker, TrackResult
 
@@ -59,6 +62,9 @@ class PoseConfig:
     on a machine whose cores are busy with other work."""
     dis: DISConfig = field(default_factory=DISConfig)
     mask: MaskConfig = field(default_factory=MaskConfig)
+    calibration: StartConfig = field(default_factory=StartConfig)
+    """Unknown intrinsics: how the focal length's start is found from the first frames (the
+    global BAs then refine it, see ``tracker.intrinsics``)."""
 
     def __post_init__(self) -> None:
         check_device(self.device)
@@ -104,7 +110,7 @@ def _as_source(frames, timestamps) -> FrameSource:
     raise InputError(f"frames must be a path, a FrameSource or images, got {type(frames).__name__}")
 
 
-def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig | None = None,
+def estimate_poses(source: FrameSource, calib: Calibration | AutoIntrinsics, config: PoseConfig | None = None,
                    depth_prior: str | Path | DepthPrior | None = None, depth_scale: float | None = None,
                    progress: bool = True, operator: UpdateOperator | None = None,
                    preprocessor: Preprocessor | None = None) -> tuple[TrackResult, Preprocessor]:
@@ -114,19 +120,73 @@ def estimate_poses(source: FrameSource, calib: Calibration, config: PoseConfig |
     ``operator`` replaces the configured frontend's update operator (its masker stays),
     e.g. :class:`~wildpose.frontend.oracle.GroundTruthFlowOperator` for a diagnostic.
     ``preprocessor``: the working-resolution preprocessor when the caller already built it
-    (with a ``depth_prior`` built on it); None builds it and checks the source first."""
+    (with a ``depth_prior`` built on it); None builds it and checks the source first.
+
+    With :class:`~wildpose.io.intrinsics.AutoIntrinsics` the intrinsics are estimated: a
+    start from the first frames, refined by the global BAs; the result's ``calibration``
+    says what was found, and the returned preprocessor carries the estimate."""
     cfg = config or PoseConfig()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if preprocessor is None:
         source.check_min_frames(2)
+    auto = auto_intrinsics(calib)
+    if auto is not None and preprocessor is None:
+        calib = _provisional(cfg, auto, source)
     pre = preprocessor or working_preprocessor(cfg, calib, source)
     depth_prior = _as_depth_prior(depth_prior, depth_scale, pre, source)
     configured, masker = _frontend(cfg)
     operator = operator or configured
-    tracker = Tracker(pre.intrinsics, pre.working_size, operator, masker, depth_prior, cfg.tracker)
+    intrinsics, tracker_cfg, start = pre.intrinsics, cfg.tracker, None
+    if auto is not None:
+        t = time.perf_counter()
+        start = _focal_start(cfg, auto, source, pre)
+        intrinsics, start_s = start.intrinsics, time.perf_counter() - t
+        tracker_cfg = replace(cfg.tracker, intrinsics=replace(cfg.tracker.intrinsics or IntrinsicsBAConfig(),
+                                                              variables=3 if auto.principal_point else 1))
+    tracker = Tracker(intrinsics, pre.working_size, operator, masker, depth_prior, tracker_cfg)
     with logs_above_bars():
-        return _track(tracker, source, pre, progress), pre
+        result = _track(tracker, source, pre, progress)
+    if auto is None:
+        return result, pre
+    return result, _calibrated(cfg, auto, source, pre, result, start, start_s)
+
+
+def _provisional(cfg: PoseConfig, auto: AutoIntrinsics, source: FrameSource) -> Calibration:
+    """A centred pinhole camera of the hinted (or default) field of view: it sets only the
+    preprocessing's geometry (resize and crop), which does not depend on the focal length."""
+    h, w = source.input_size
+    fov = auto.fov_hint_deg if auto.fov_hint_deg is not None else cfg.calibration.default_fov_deg
+    return centred_calibration((h, w), focal_for_fov(fov, w))
+
+
+def _focal_start(cfg: PoseConfig, auto: AutoIntrinsics, source: FrameSource, pre: Preprocessor):
+    """The focal length's start (working resolution) from corners of the first frames."""
+    views = CornerViews(cfg.calibration, cfg.tracker.two_view)
+    for frame in source:
+        if not views.add(pre(frame.rgb)):
+            break
+    return estimate_start(views, pre.working_size, auto.fov_hint_deg, auto.principal_point, cfg.calibration)
+
+
+def _calibrated(cfg: PoseConfig, auto: AutoIntrinsics, source: FrameSource, pre: Preprocessor,
+                result: TrackResult, start, start_s: float) -> Preprocessor:
+    """The preprocessor with the estimated intrinsics, and the estimate in ``result.calibration``."""
+    info = result.calibration
+    working = np.asarray(info["intrinsics"], dtype=np.float64)
+    if not auto.principal_point:
+        working[2:] = pre.intrinsics[2:]
+    K_in = input_intrinsics(working, pre.scale, pre.crop)
+    calibrated = working_preprocessor(cfg, Calibration(K_in, None, source.input_size), source)
+    info.update({
+        "mode": auto.mode, "fov_hint_deg": auto.fov_hint_deg,
+        "intrinsics": working.tolist(), "intrinsics_input": K_in.tolist(),
+        "fov_deg": fov_for_focal(float(K_in[0]), source.input_size[1]),
+        "start_method": start.method, "start_constrained": start.constrained,
+        "start_focal_std": start.focal_std, "start_views": start.views, "start_corners": start.corners,
+    })
+    result.timings["calibration_start"] = start_s
+    return calibrated
 
 
 def _track(tracker: Tracker, source, pre, progress: bool) -> TrackResult:
@@ -156,13 +216,15 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
              config: PoseConfig | Mapping | None = None, overwrite: bool = False,
              depth_prior: str | Path | DepthPrior | None = None,
              depth_scale: float | None = None, progress: bool = True,
-             command: list[str] | None = None) -> Path:
+             command: list[str] | None = None, fov_hint: float | None = None) -> Path:
     """Estimate poses and motion masks for a video and write the pose-stage folder.
 
     Args:
         frames: a video / image-folder / TUM-folder path, a :class:`FrameSource`, or RGB
             uint8 images [H, W, 3] (a list, an array, or any iterable).
-        intrinsics: (fx, fy, cx, cy) at the input resolution, or a :class:`Calibration`.
+        intrinsics: (fx, fy, cx, cy) at the input resolution, or a :class:`Calibration`;
+            unknown: ``"auto"`` (the focal length is estimated, principal point at the image
+            centre), ``"auto-pp"`` (also the principal point) or an ``AutoIntrinsics``.
         out_dir: output folder (written atomically; refused if it exists unless overwrite).
         timestamps: per-frame seconds for image inputs (default: indices).
         distortion: OpenCV coefficients (k1 k2 p1 p2 [k3]); frames are undistorted.
@@ -170,6 +232,7 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
             ``tracker``, ``dis``, ``mask``), e.g. from ``wp-eval --config``.
         depth_prior: folder of per-frame depth maps (or a DepthPrior).
         command: the command line that asked for this run, for run.json.
+        fov_hint: with unknown intrinsics, the horizontal field of view (degrees) to start from.
     Returns:
         The output folder.
     """
@@ -178,14 +241,21 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
     output = OutputFolder(out_dir, overwrite=overwrite, marker="run.json",
                           inputs=[source.path, *([depth_prior] if isinstance(depth_prior, (str, Path)) else [])])
     output.check()  # before the long work, not after it
-    calib = intrinsics if isinstance(intrinsics, Calibration) else Calibration(
-        np.asarray(intrinsics, dtype=np.float64).reshape(-1),
-        None if distortion is None else np.asarray(distortion, dtype=np.float64))
+    auto = auto_intrinsics(intrinsics, fov_hint)
+    if auto is not None:
+        if distortion is not None:
+            raise InputError("unknown intrinsics are estimated for a pinhole camera: undistort the "
+                             "frames first, or give the calibration with its distortion")
+        calib = auto
+    else:
+        calib = intrinsics if isinstance(intrinsics, Calibration) else Calibration(
+            np.asarray(intrinsics, dtype=np.float64).reshape(-1),
+            None if distortion is None else np.asarray(distortion, dtype=np.float64))
     t = time.perf_counter()
     source.check_min_frames(2)
-    pre = working_preprocessor(cfg, calib, source)
+    pre = working_preprocessor(cfg, calib if auto is None else _provisional(cfg, auto, source), source)
     prior = _as_depth_prior(depth_prior, depth_scale, pre, source)  # files checked before tracking
-    result, _ = estimate_poses(source, calib, cfg, prior, progress=progress, preprocessor=pre)
+    result, pre = estimate_poses(source, calib, cfg, prior, progress=progress, preprocessor=pre)
     elapsed = time.perf_counter() - t
 
     def dynamic_masks():
@@ -206,6 +276,7 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
                    "edges": int(len(result.edge_ii)), **result.counts},
         "fps": len(result.c2w) / max(elapsed, 1e-9),
         "blurred_frames": result.blurred_runs,
+        "calibration": result.calibration,
     }
     pose = PoseResult(
         c2w=result.c2w, frame_indices=result.frame_indices, timestamps=result.timestamps,

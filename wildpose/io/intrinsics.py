@@ -36,8 +36,60 @@ import yaml
 
 from ..errors import InputError, MissingInputError
 
-__all__ = ["Calibration", "parse_intrinsics", "validate", "resize_intrinsics", "intrinsics_for_size",
-           "crop_intrinsics"]
+__all__ = ["Calibration", "AutoIntrinsics", "auto_intrinsics", "parse_intrinsics", "validate",
+           "resize_intrinsics", "intrinsics_for_size", "crop_intrinsics", "centred_calibration",
+           "input_intrinsics"]
+
+AUTO_MODES = ("auto", "auto-pp")
+"""The words that ask for unknown intrinsics: estimated from the video (``auto``: the focal
+length, principal point at the image centre; ``auto-pp``: also the principal point)."""
+
+
+@dataclass(frozen=True)
+class AutoIntrinsics:
+    """Unknown intrinsics, estimated from the video: square pixels, the focal length (and
+    with ``principal_point`` the principal point, else the image centre), started from
+    ``fov_hint_deg`` (horizontal field of view) when given, else found by a sweep."""
+
+    principal_point: bool = False
+    fov_hint_deg: float | None = None
+
+    def __post_init__(self):
+        if self.fov_hint_deg is not None and not 1.0 <= float(self.fov_hint_deg) <= 170.0:
+            raise InputError(f"the field-of-view hint must be between 1 and 170 degrees, got {self.fov_hint_deg}")
+
+    @property
+    def mode(self) -> str:
+        return AUTO_MODES[1] if self.principal_point else AUTO_MODES[0]
+
+
+def auto_intrinsics(value, fov_hint_deg: float | None = None) -> AutoIntrinsics | None:
+    """An :class:`AutoIntrinsics` when ``value`` asks for it (an AutoIntrinsics, or the word
+    ``auto`` / ``auto-pp``, alone or as a one-element list), else None. A ``fov_hint_deg``
+    without such a value is an error: the hint only starts an estimate."""
+    if isinstance(value, AutoIntrinsics):
+        return value if fov_hint_deg is None else AutoIntrinsics(value.principal_point, fov_hint_deg)
+    word = value[0] if isinstance(value, (list, tuple)) and len(value) == 1 else value
+    if isinstance(word, str) and word.strip().lower() in AUTO_MODES:
+        return AutoIntrinsics(word.strip().lower() == AUTO_MODES[1], fov_hint_deg)
+    if fov_hint_deg is not None:
+        raise InputError("a field-of-view hint (--fov-hint) needs --intrinsics auto or auto-pp")
+    return None
+
+
+def centred_calibration(size: tuple[int, int], focal: float) -> "Calibration":
+    """A pinhole camera of an (H, W) image with square pixels, principal point at the centre."""
+    h, w = size
+    return Calibration(np.array([focal, focal, (w - 1) / 2.0, (h - 1) / 2.0]), None, (h, w))
+
+
+def input_intrinsics(working, scale: tuple[float, float], crop: tuple[int, int]) -> np.ndarray:
+    """Input-resolution intrinsics [4] of working-resolution ones, for an input resized by
+    ``scale = (sy, sx)`` and cropped at ``crop = (top, left)``: the inverse of the
+    preprocessing's effect."""
+    top, left = crop
+    uncropped = crop_intrinsics(working, -top, -left)
+    return resize_intrinsics(uncropped, 1.0 / scale[1], 1.0 / scale[0])
 
 # Coefficient counts that cv2.initUndistortRectifyMap accepts.
 _DISTORTION_COUNTS = (4, 5, 8, 12, 14)

@@ -60,7 +60,8 @@ class Backend:
             if loop_pairs is not None:
                 pairs += [(pos[a], pos[b]) for a, b in loop_pairs if a in pos and b in pos]
             pairs += list(fac.existing())
-            self.edges = fac.optimise_pairs(pairs, iters, t0=1, ba=self.ba_config(), use_prior=use_prior)
+            self.edges = fac.optimise_pairs(pairs, iters, t0=1, ba=self.ba_config(), use_prior=use_prior,
+                                            calibrate=True)
         self.stats.global_ba += 1
 
     def ba_config(self) -> BAConfig:

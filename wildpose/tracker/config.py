@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..ba import BAConfig
+from ..ba import BAConfig, IntrinsicsBAConfig
 from .two_view import TwoViewConfig
 
 
@@ -179,3 +179,5 @@ class TrackerConfig:
     filler: FillerConfig = field(default_factory=FillerConfig)
     blur: BlurConfig = field(default_factory=BlurConfig)
     forward: ForwardConfig = field(default_factory=ForwardConfig)
+    intrinsics: IntrinsicsBAConfig | None = None
+    """Unknown intrinsics: the global BAs estimate them from this start (None: they are known)."""

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..ba import BAConfig, bundle_adjust
+from ..ba import BAConfig, bundle_adjust, bundle_adjust_intrinsics
 from ..contracts import MotionMasker, UpdateOperator
 from ..geometry.projective import projective_transform
 from .graph import FrameGraph
@@ -36,6 +36,8 @@ class Factors:
         # (input frame index i, j) -> (operator state, masker state) of that edge: what
         # earlier graphs computed for the pair, reused when it gets an edge again.
         self.pair_state: dict[tuple[int, int], tuple[dict, dict]] = {}
+        # An IntrinsicsRefiner when the intrinsics are unknown: BAs with ``calibrate`` move them.
+        self.refiner = None
 
     # ------------------------------------------------------------------ graph
     def existing(self) -> set[tuple[int, int]]:
@@ -86,8 +88,9 @@ class Factors:
 
     # ------------------------------------------------------------------ optimisation
     def iterate(self, ii: Tensor, jj: Tensor, op: dict, mk: dict, t0: int, ba: BAConfig,
-                use_prior: bool, motion_only: bool = False):
-        """One operator update + motion masks + BA over the frames the edges touch.
+                use_prior: bool, motion_only: bool = False, calibrate: bool = False):
+        """One operator update + motion masks + BA over the frames the edges touch (with
+        ``calibrate`` and a refiner, the intrinsics are BA variables too).
         Returns the new operator state, the masks [E, h, w] and the update."""
         store = self.store
         with self.timers("operator"):
@@ -108,10 +111,15 @@ class Factors:
                               torch.ones_like(eta))
             prior = store.prior[frames] if use_prior and bool((store.prior[frames] > 0).any()) else None
             weight = upd.weight * self.masker.ba_weight(masks)[..., None]
-            poses, disps = bundle_adjust(store.poses[frames], store.disps[frames], self.K8,
-                                         upd.target, weight, eta, li, lj,
-                                         t0=int((frames < t0).sum()), prior=prior,
-                                         motion_only=motion_only, config=ba)
+            args = (store.poses[frames], store.disps[frames], self.K8, upd.target, weight, eta, li, lj)
+            if calibrate and self.refiner is not None and not motion_only:
+                out = bundle_adjust_intrinsics(*args, t0=int((frames < t0).sum()), prior=prior,
+                                               config=ba, calib=self.refiner.cfg)
+                poses, disps = out.poses, out.disps
+                self.refiner.update(out.intrinsics, out.posterior)
+            else:
+                poses, disps = bundle_adjust(*args, t0=int((frames < t0).sum()), prior=prior,
+                                             motion_only=motion_only, config=ba)
             store.poses = store.poses.index_copy(0, frames, poses)
             store.disps = store.disps.index_copy(0, frames, disps)
         return op, masks, upd
@@ -135,7 +143,7 @@ class Factors:
         self.remember(ii, jj, op, mk)
         return masks
 
-    def optimise_pairs(self, pairs, iters, t0, ba, use_prior):
+    def optimise_pairs(self, pairs, iters, t0, ba, use_prior, calibrate: bool = False):
         """Rounds over an ad-hoc graph of position pairs; poses before t0 are fixed."""
         pairs = sorted(set(pairs))
         op, mk = self.edge_states(pairs)
@@ -143,6 +151,6 @@ class Factors:
         jj = torch.tensor([p[1] for p in pairs])
         masks = None
         for _ in range(iters):
-            op, masks, _ = self.iterate(ii, jj, op, mk, t0, ba, use_prior)
+            op, masks, _ = self.iterate(ii, jj, op, mk, t0, ba, use_prior, calibrate=calibrate)
         self.remember(ii, jj, op, mk)
         return ii, jj, masks

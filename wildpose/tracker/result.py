@@ -35,6 +35,7 @@ class TrackResult:
     blurred_runs: list  # [first, last] input frame indices of the motion-blurred stretches
     counts: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
+    calibration: dict | None = None  # unknown intrinsics: IntrinsicsRefiner.summary()
 
 
 def track_result(store: KeyframeStore, frames: list[tuple[int, float]], sharpness: list[float],

@@ -27,6 +27,7 @@ from .keyframes import KeyframeStore
 from .loops import LoopCloser
 from .motion_filter import MotionFilter
 from .poses import constant_velocity, placed
+from .refine_intrinsics import IntrinsicsRefiner
 from .result import TrackResult, track_result
 from .state import Timers, TrackStats
 from .two_view import KeyframeLocator
@@ -68,6 +69,8 @@ class Tracker:
         self.loops = LoopCloser(self.factors, self.locator, cfg.loop, cfg.window.size, cfg.beta,
                                 self.stats, self.timers)
         self.backend = Backend(self.factors, cfg.backend, cfg.forward, cfg.beta, self.stats, self.timers)
+        if cfg.intrinsics is not None:
+            self.factors.refiner = IntrinsicsRefiner(self.store, self.locator, cfg.intrinsics)
         self._newest_view = None  # the newest keyframe's corners (a TwoView)
         self.frames: list[tuple[int, float]] = []
         self.sharpness: list[float] = []  # one per frame, as self.frames
@@ -111,8 +114,11 @@ class Tracker:
                                      self.frames, frames_again, static, cfg.filler, cfg.backend.ba,
                                      cfg.use_masks)
         self.stats.filler_refined, self.stats.filler_interpolated = filled.refined, filled.interpolated
-        return track_result(self.store, self.frames, self.sharpness, self.backend.edges, filled,
-                            cfg.blur, self.stats, self.timers.totals)
+        result = track_result(self.store, self.frames, self.sharpness, self.backend.edges, filled,
+                              cfg.blur, self.stats, self.timers.totals)
+        if self.factors.refiner is not None:
+            result.calibration = self.factors.refiner.summary()
+        return result
 
     def _warn_if_views_barely_overlap(self):
         """Most new keyframes placed by the motion model means the corners tracked from the
