@@ -178,10 +178,14 @@ def _calibrated(cfg: PoseConfig, auto: AutoIntrinsics, source: FrameSource, pre:
         working[2:] = pre.intrinsics[2:]
     K_in = input_intrinsics(working, pre.scale, pre.crop)
     calibrated = working_preprocessor(cfg, Calibration(K_in, None, source.input_size), source)
+    focal_std = info["focal_std"] if info["constrained"] else start.focal_std
+    pp_std = info["principal_point_std"] or [0.0, 0.0]
+    std = [focal_std * K_in[0], focal_std * K_in[1], pp_std[0] / pre.scale.x, pp_std[1] / pre.scale.y]
     info.update({
         "mode": auto.mode, "fov_hint_deg": auto.fov_hint_deg,
         "intrinsics": working.tolist(), "intrinsics_input": K_in.tolist(),
         "fov_deg": fov_for_focal(float(K_in[0]), source.input_size[1]),
+        "intrinsics_input_std": [float(s) for s in std],
         "start_method": start.method, "start_constrained": start.constrained,
         "start_focal_std": start.focal_std, "start_views": start.views, "start_corners": start.corners,
     })
@@ -284,7 +288,8 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
         intrinsics_input=pre.intrinsics_input, image_size=pre.working_size,
         input_size=pre.input_size, keyframe_disps=result.keyframe_disps,
         static_prob=result.static_prob, edge_ii=result.edge_ii, edge_jj=result.edge_jj,
-        edge_masks=result.edge_masks, dynamic_masks_input_res=dynamic_masks(), run_info=run_info)
+        edge_masks=result.edge_masks, dynamic_masks_input_res=dynamic_masks(), run_info=run_info,
+        intrinsics_std=None if result.calibration is None else result.calibration["intrinsics_input_std"])
     with output as tmp:
         write_pose_outputs(tmp, pose)
     return output.path

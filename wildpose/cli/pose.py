@@ -32,7 +32,12 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
     ap.add_argument("--intrinsics", nargs="+", metavar="V",
                     help="fx fy cx cy in input pixels (spaces or commas), or a calibration file "
                          "(txt/json/yaml, optional distortion coefficients: frames are then "
-                         "undistorted)")
+                         "undistorted); unknown: 'auto' estimates the focal length from the video "
+                         "(square pixels, principal point at the image centre), 'auto-pp' also "
+                         "the principal point")
+    ap.add_argument("--fov-hint", type=positive_float, default=None, metavar="DEG",
+                    help="with --intrinsics auto: the horizontal field of view to start from "
+                         "(default: found by a sweep over the first frames)")
     ap.add_argument("--stride", type=positive_int, default=1, help="use every N-th frame")
     ap.add_argument("--start", type=non_negative_int, default=0, help="first frame index")
     ap.add_argument("--end", type=positive_int, default=None, help="stop before this frame index")
@@ -103,11 +108,14 @@ def pose_config(args) -> PoseConfig:
 
 
 def calibration(args):
-    from wildpose.io.intrinsics import parse_intrinsics
+    from wildpose.io.intrinsics import auto_intrinsics, parse_intrinsics
 
     vals = args.intrinsics
     if not vals:
-        raise WildPoseError("--intrinsics is required: fx fy cx cy, or a calibration file")
+        raise WildPoseError("--intrinsics is required: fx fy cx cy, a calibration file, or auto")
+    auto = auto_intrinsics(vals, args.fov_hint)
+    if auto is not None:
+        return auto
     numbers = [v for text in vals for v in re.split(r"[,\s]+", text.strip()) if v]
     if len(vals) == 1 and not all(_is_number(v) for v in numbers):
         return parse_intrinsics(file=vals[0])

@@ -186,6 +186,8 @@ class PoseResult:
         (frame_index, [H_in, W_in] bool) with one entry per frame (True = moving); an
         iterable is consumed once, while writing.
     run_info: JSON-ready dict for run.json (input, config, versions, timings, counts).
+    intrinsics_std: estimated intrinsics only: [4] standard deviations of
+        ``intrinsics_input`` (pixels; 0 for what was not estimated), else None.
     """
 
     c2w: Any
@@ -203,11 +205,12 @@ class PoseResult:
     edge_masks: Any
     dynamic_masks_input_res: Any = None
     run_info: dict = field(default_factory=dict)
+    intrinsics_std: Any = None
 
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name not in ("dynamic_masks_input_res", "run_info") and \
+            if f.name not in ("dynamic_masks_input_res", "run_info", "intrinsics_std") and \
                     not isinstance(v, DiskMaps):  # a DiskMaps stays on disk
                 setattr(self, f.name, _np(v))
         self.c2w = _check_poses(self.c2w, "PoseResult.c2w")
@@ -282,7 +285,8 @@ def write_pose_outputs(folder: str | Path, result: PoseResult) -> None:
     save_npz(folder / "poses.npz", c2w=r.c2w, frame_indices=r.frame_indices,
              timestamps=r.timestamps, keyframe_indices=kf, intrinsics=r.intrinsics,
              intrinsics_input=r.intrinsics_input, image_size=np.array(r.image_size),
-             input_size=np.array(r.input_size))
+             input_size=np.array(r.input_size),
+             **({} if r.intrinsics_std is None else {"intrinsics_input_std": np.asarray(r.intrinsics_std)}))
     save_npz(folder / "keyframes.npz", disps=r.keyframe_disps.astype(np.float32),
              keyframe_indices=kf, c2w=r.c2w[kf],
              intrinsics=resize_intrinsics(r.intrinsics, 1.0 / LOWRES_FACTOR))

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
 
 from .two_view import KeyframeLocator, TwoViewConfig
 
@@ -32,7 +33,7 @@ class StartConfig:
 
     fov_range_deg: tuple[float, float] = (30.0, 120.0)
     """Horizontal fields of view the sweep covers."""
-    steps: int = 10
+    steps: int = 8
     """Focal lengths of the sweep (log-spaced over ``fov_range_deg``)."""
     max_frames: int = 90
     """Frames read, at most, to collect the views."""
@@ -44,6 +45,10 @@ class StartConfig:
     """Corners tracked into every view, at least; a view that fewer reach ends the set."""
     max_points: int = 300
     """Corners used, at most (evenly subsampled)."""
+    sweep_iters: int = 15
+    """Levenberg-Marquardt iterations per candidate of the sweep."""
+    refine_iters: int = 50
+    """Levenberg-Marquardt iterations of the refinement with the focal length free."""
     loss_px: float = 1.0
     """Scale (working-resolution pixels) of the robust (soft L1) loss on reprojection errors."""
     max_std: float = 0.1
@@ -123,6 +128,12 @@ class CornerViews:
         return np.stack([self.chain.tracks[k][alive] for k in self.selected]).astype(np.float64)
 
 
+def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b by torch's matmul (its thread setting) rather than numpy's BLAS, whose threads
+    spin for products this small."""
+    return (torch.from_numpy(np.ascontiguousarray(a)) @ torch.from_numpy(np.ascontiguousarray(b))).numpy()
+
+
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotation R [3, 3] minimising sum |b - R a|^2 over unit vectors a, b [n, 3]."""
     U, _, Vt = np.linalg.svd(b.T @ a)
@@ -199,17 +210,19 @@ class _TrackBA:
                         Jc[..., c, 6 * m1 + 1 + c] += 1.0
             Jr = np.einsum("knca,ka->knc", dP, t)  # d / d rho [m1, n, 2]
             wJc = Jc * w[..., None, None]
-            Hcc = np.einsum("kncp,kncq->pq", wJc, Jc)
-            Hcr = np.einsum("kncp,knc->pn", wJc, Jr)
-            Hrr = np.einsum("knc,knc,kn->n", Jr, Jr, w)
-            gc = -np.einsum("kncp,knc->p", wJc, r)
-            gr = -np.einsum("knc,knc,kn->n", Jr, r, w)
+            flat, wflat = Jc.reshape(-1, P), wJc.reshape(-1, P)
+            Hcc = _mm(wflat.T, flat)
+            Hcr = (wJc * Jr[..., None]).sum((0, 2)).T
+            wJr = Jr * w[..., None]
+            Hrr = (wJr * Jr).sum((0, 2))
+            gc = -_mm(wflat.T, r.reshape(-1, 1))[:, 0]
+            gr = -(wJr * r).sum((0, 2))
             Hrr_d = Hrr + 1e-9
-            info = Hcc - (Hcr / Hrr_d) @ Hcr.T
+            info = Hcc - _mm(Hcr / Hrr_d, Hcr.T)
             improved = False
             for _ in range(6):
                 Hr = Hrr * (1 + lam) + 1e-9
-                S = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-12 * np.eye(P) - (Hcr / Hr) @ Hcr.T
+                S = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-12 * np.eye(P) - _mm(Hcr / Hr, Hcr.T)
                 try:
                     dc = np.linalg.solve(S, gc - Hcr @ (gr / Hr))
                 except np.linalg.LinAlgError:
@@ -312,11 +325,11 @@ def estimate_start(views: CornerViews, size: tuple[int, int], fov_hint_deg: floa
     best = None
     for f in candidates:
         for R, t, rho in ba.starts(K_of(f)):
-            found = ba.solve(R, t, rho, K_of(f))
+            found = ba.solve(R, t, rho, K_of(f), iters=cfg.sweep_iters)
             if best is None or found[0] < best[0]:
                 best = found
     free_k = 3 if principal_point else 1
-    cost, R, t, rho, K, info = ba.solve(*best[1:5], free_k=free_k, iters=50)
+    cost, R, t, rho, K, info = ba.solve(*best[1:5], free_k=free_k, iters=cfg.refine_iters)
     sigma2 = 2.0 * cost / max(2 * (m - 1) * n - 6 * (m - 1) - n - free_k, 1)
     try:
         # Information of the log focal length with the poses eliminated (the scale
