@@ -24,8 +24,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-
 from bench_pose import SHARED, run_cli
+
 from eval.metrics.trajectory import ate
 from wildpose.io import parse_intrinsics, read_tum
 from wildpose.synth import SceneConfig, generate, write_tum
