@@ -82,8 +82,8 @@ def synthetic(tmp: Path, frames: int) -> dict:
     return res
 
 
-def hololens(tmp: Path, max_frames: int | None) -> dict:
-    root = SHARED / "hololens-000"
+def hololens(tmp: Path, data: Path, max_frames: int | None) -> dict:
+    root = data / "hololens-000"
     if not root.exists():
         return {}
     K = parse_intrinsics(file=root / "K.txt").intrinsics
@@ -95,8 +95,8 @@ def hololens(tmp: Path, max_frames: int | None) -> dict:
     return {"hololens": run_three(tmp, "hololens", args, K, width, gt)}
 
 
-def kitti(tmp: Path) -> dict:
-    root = SHARED / "kitti-06-first51"
+def kitti(tmp: Path, data: Path) -> dict:
+    root = data / "kitti-06-first51"
     if not root.exists():
         return {}
     K = parse_intrinsics(file=root / "calib.txt").intrinsics
@@ -114,6 +114,7 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--only", default="synth,hololens,kitti", help="comma-separated sequences to run")
     ap.add_argument("--max-frames", type=int, default=None, help="hololens: only the first N frames")
+    ap.add_argument("--data", type=Path, default=SHARED, help="folder of hololens-000 and kitti-06-first51")
     ap.add_argument("--synth-frames", type=int, default=60, help="frames of each generated scene")
     args = ap.parse_args()
     only = set(args.only.split(","))
@@ -123,10 +124,10 @@ def main() -> int:
         if "synth" in only:
             res.update(synthetic(tmp, args.synth_frames))
         if "hololens" in only:
-            res.update(hololens(tmp, args.max_frames))
+            res.update(hololens(tmp, args.data, args.max_frames))
         if "kitti" in only:
-            res.update(kitti(tmp))
-    res["all_targets_met"] = all(all(v["meets"].values()) for v in res.values() if isinstance(v, dict))
+            res.update(kitti(tmp, args.data))
+    res["all_targets_met"] = bool(res) and all(all(v["meets"].values()) for v in res.values() if isinstance(v, dict))
     if args.json:
         print(json.dumps(res, indent=1))
     else:
