@@ -135,14 +135,8 @@ def bundle_adjust(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Ten
         (poses [N, 7], disps [N, h, w]) after the update; inputs are not modified.
     """
     cfg = config or BAConfig()
-    _validate(poses, disps, intrinsics, targets, weights, eta, ii, jj, prior, prior_mask)
-    ii, jj = ii.long(), jj.long()
-    if prior is not None and prior_mask is None:
-        prior_mask = prior > 0
-    if cfg.damping_scale != 1.0:
-        eta = eta * cfg.damping_scale
-    order, groups = _edge_groups(ii, poses.shape[0])
-    ii, jj, targets, weights = ii[order], jj[order], targets[order], weights[order]
+    ii, jj, targets, weights, eta, groups, prior_mask = _prepared(
+        poses, disps, intrinsics, targets, weights, eta, ii, jj, prior, prior_mask, cfg)
     for _ in range(cfg.iterations):
         poses, disps, _ = _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii,
                                              jj, groups, t0, prior, prior_mask, motion_only, cfg)
@@ -173,6 +167,19 @@ def bundle_adjust_intrinsics(poses: Tensor, disps: Tensor, intrinsics: Tensor, t
         raise InputError("bundle_adjust_intrinsics: the intrinsics are shared, give them as [4]")
     if kcfg.variables not in (1, 3):
         raise InputError(f"bundle_adjust_intrinsics: variables must be 1 or 3, got {kcfg.variables}")
+    ii, jj, targets, weights, eta, groups, prior_mask = _prepared(
+        poses, disps, intrinsics, targets, weights, eta, ii, jj, prior, prior_mask, cfg)
+    posterior = None
+    for _ in range(cfg.iterations):
+        poses, disps, (intrinsics, posterior) = _gauss_newton_step(
+            poses, disps, intrinsics, targets, weights, eta, ii, jj, groups, t0, prior,
+            prior_mask, False, cfg, kcfg)
+    return CalibratedBA(poses, disps, intrinsics, posterior)
+
+
+def _prepared(poses, disps, intrinsics, targets, weights, eta, ii, jj, prior, prior_mask, cfg: BAConfig):
+    """Checked inputs, the edges in :func:`_edge_groups` order with their groups, the scaled
+    damping and the prior's mask."""
     _validate(poses, disps, intrinsics, targets, weights, eta, ii, jj, prior, prior_mask)
     ii, jj = ii.long(), jj.long()
     if prior is not None and prior_mask is None:
@@ -180,13 +187,7 @@ def bundle_adjust_intrinsics(poses: Tensor, disps: Tensor, intrinsics: Tensor, t
     if cfg.damping_scale != 1.0:
         eta = eta * cfg.damping_scale
     order, groups = _edge_groups(ii, poses.shape[0])
-    ii, jj, targets, weights = ii[order], jj[order], targets[order], weights[order]
-    posterior = None
-    for _ in range(cfg.iterations):
-        poses, disps, (intrinsics, posterior) = _gauss_newton_step(
-            poses, disps, intrinsics, targets, weights, eta, ii, jj, groups, t0, prior,
-            prior_mask, False, cfg, kcfg)
-    return CalibratedBA(poses, disps, intrinsics, posterior)
+    return ii[order], jj[order], targets[order], weights[order], eta, groups, prior_mask
 
 
 def _sum_xy(x: Tensor, dim: int = -1) -> Tensor:
