@@ -97,3 +97,16 @@ def test_pose_stage_with_auto_intrinsics(tmp_path):
     assert np.isfinite(info["focal_std"]) and info["constrained"]
     assert np.allclose(npz["intrinsics_input"], info["intrinsics_input"])
     assert npz["intrinsics"][0] == pytest.approx(info["intrinsics"][0])
+
+
+def test_two_frame_clip_with_auto_intrinsics(tmp_path, caplog):
+    """Too short a clip to constrain anything: it still runs, warns and keeps the start."""
+    from wildpose.pipeline import run_pose
+
+    seq = _scene("handheld", 50.0, frames=2)
+    with caplog.at_level(logging.WARNING):
+        out = run_pose(list(seq.rgb), "auto", tmp_path / "out", progress=False, fov_hint=55.0)
+    info = json.loads((out / "run.json").read_text())["calibration"]
+    assert not info["constrained"]
+    assert info["fov_deg"] == pytest.approx(55.0, abs=0.5)
+    assert "focal length" in caplog.text

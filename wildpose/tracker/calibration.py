@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -88,7 +88,7 @@ class CornerViews:
     def __init__(self, config: StartConfig | None = None, two_view: TwoViewConfig | None = None):
         self.cfg = config or StartConfig()
         # The focal length does not enter the tracking; the locator is used only for its LK.
-        self.locator = KeyframeLocator((1.0, 1.0, 0.0, 0.0), two_view or TwoViewConfig(loop_keypoints=0))
+        self.locator = KeyframeLocator((1.0, 1.0, 0.0, 0.0), replace(two_view or TwoViewConfig(), loop_keypoints=0))
         self.chain = None
         self.selected: list[int] = []  # chain positions of the views
         self.frames = 0
