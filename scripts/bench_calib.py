@@ -37,7 +37,8 @@ TIME_TARGET = 0.15
 
 # (camera motion, horizontal field of view in degrees) of the generated scenes.
 SYNTH_CASES = [("handheld", 45.0), ("rotation", 80.0), ("rotation_multi", 60.0), ("lateral", 55.0),
-               ("orbital", 70.0), ("spiral", 90.0), ("vertical", 65.0), ("linear", 50.0), ("static", 60.0)]
+               ("orbital", 70.0), ("spiral", 90.0), ("vertical", 65.0), ("linear", 50.0)]
+# A static camera has no trajectory to align (its degenerate case is in tests/test_calib.py).
 
 
 def run_three(tmp: Path, name: str, args: list[str], K: np.ndarray, width: int, gt: np.ndarray) -> dict:
@@ -67,10 +68,12 @@ def run_three(tmp: Path, name: str, args: list[str], K: np.ndarray, width: int, 
     return out
 
 
-def synthetic(tmp: Path, frames: int) -> dict:
+def synthetic(tmp: Path, frames: int, motions: set[str] | None) -> dict:
     res = {}
     h, w = 240, 320
     for k, (motion, fov) in enumerate(SYNTH_CASES):
+        if motions and motion not in motions:
+            continue
         f = focal_for_fov(fov, w)
         scene = tmp / f"synth_{motion}"
         cfg = SceneConfig(height=h, width=w, frames=frames, motion=motion, dynamic=1, seed=k,
@@ -79,6 +82,7 @@ def synthetic(tmp: Path, frames: int) -> dict:
         _, gt = read_tum(scene / "groundtruth.txt")
         K = np.loadtxt(scene / "intrinsics.txt", comments="#")
         res[f"synth_{motion}"] = run_three(tmp, f"synth_{motion}", [str(scene)], K, w, gt)
+        print(json.dumps({f"synth_{motion}": res[f"synth_{motion}"]}), file=sys.stderr, flush=True)
     return res
 
 
@@ -115,6 +119,8 @@ def main() -> int:
     ap.add_argument("--only", default="synth,hololens,kitti", help="comma-separated sequences to run")
     ap.add_argument("--max-frames", type=int, default=None, help="hololens: only the first N frames")
     ap.add_argument("--data", type=Path, default=SHARED, help="folder of hololens-000 and kitti-06-first51")
+    ap.add_argument("--motions", default="", help="comma-separated camera motions of the generated "
+                    "scenes (default: all)")
     ap.add_argument("--synth-frames", type=int, default=60, help="frames of each generated scene")
     args = ap.parse_args()
     only = set(args.only.split(","))
@@ -122,7 +128,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         if "synth" in only:
-            res.update(synthetic(tmp, args.synth_frames))
+            res.update(synthetic(tmp, args.synth_frames, set(filter(None, args.motions.split(",")))))
         if "hololens" in only:
             res.update(hololens(tmp, args.data, args.max_frames))
         if "kitti" in only:
