@@ -37,6 +37,9 @@ class IntrinsicsBAConfig:
     min_information: float = 1e-3
     """Fraction of a variable's own information left after the poses are eliminated below
     which it is held: the poses explain its effect (a degenerate motion)."""
+    hold_forward: bool = True
+    """The tracker's global BAs keep the focal length of a camera travelling along its
+    optical axis (see :meth:`~wildpose.tracker.backend.Backend.calibrates`)."""
     information_lm: float = 1e-6
     """Relative damping of the pose block when judging information and covariance: far
     less than the step's, whose damping would hide a degenerate direction."""

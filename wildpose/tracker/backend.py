@@ -61,8 +61,22 @@ class Backend:
                 pairs += [(pos[a], pos[b]) for a, b in loop_pairs if a in pos and b in pos]
             pairs += list(fac.existing())
             self.edges = fac.optimise_pairs(pairs, iters, t0=1, ba=self.ba_config(), use_prior=use_prior,
-                                            calibrate=True)
+                                            calibrate=self.calibrates())
         self.stats.global_ba += 1
+
+    def calibrates(self) -> bool:
+        """Whether the global BA moves the intrinsics (when unknown): not for a camera that
+        travels along its optical axis, where only its small rotations constrain the focal
+        length and the flow's radial errors bias it (``IntrinsicsBAConfig.hold_forward``)."""
+        refiner = self.factors.refiner
+        if refiner is None or not refiner.cfg.hold_forward:
+            return refiner is not None
+        angle = travel_angle(self.factors.store.poses)
+        forward = angle is not None and angle < self.forward.max_angle
+        if forward and not refiner.held_forward:
+            log.info("the camera travels along its optical axis: the focal length stays at its start")
+        refiner.held_forward = forward
+        return not forward
 
     def ba_config(self) -> BAConfig:
         """The global BAs' step: ``backend.ba``, with less disparity damping for a camera

@@ -40,6 +40,7 @@ class IntrinsicsRefiner:
         self.posterior: IntrinsicsPosterior | None = None
         self.updates = 0  # global-BA steps that moved the focal length
         self.held = 0  # steps that held it (not constrained)
+        self.held_forward = False  # the latest global BA kept it: the camera travels forward
 
     @property
     def intrinsics8(self) -> Tensor:
@@ -71,7 +72,10 @@ class IntrinsicsRefiner:
         deviation and principal point's (working pixels), and how many steps moved it."""
         post = self.posterior
         std = [math.inf] * self.cfg.variables if post is None else post.std.double().tolist()
-        if not self.constrained():
+        if self.held_forward:
+            log.warning("the camera travels along its optical axis, which barely constrains the focal "
+                        "length: it stays at its start; give --intrinsics or --fov-hint for a better one")
+        elif not self.constrained():
             log.warning("the video does not constrain the focal length (degenerate motion: no "
                         "rotation, or too short a clip): it stays at its start value; give "
                         "--intrinsics or --fov-hint for a better one")
@@ -80,7 +84,8 @@ class IntrinsicsRefiner:
             "start": resize_intrinsics(self.start.double().numpy(), MAP_FACTOR).tolist(),
             "focal_std": float(std[0]),
             "principal_point_std": [float(s) * MAP_FACTOR for s in std[1:3]] or None,
-            "constrained": self.constrained(),
+            "constrained": self.constrained() and not self.held_forward,
+            "held_forward": self.held_forward,
             "refined_steps": self.updates,
             "held_steps": self.held,
             "information": None if post is None else post.information.double().tolist(),
