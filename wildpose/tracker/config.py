@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..ba import BAConfig
+from ..ba import BAConfig, IntrinsicsBAConfig
 from .two_view import TwoViewConfig
 
 
@@ -186,3 +186,5 @@ class TrackerConfig:
     """The motion-blur report."""
     forward: ForwardConfig = field(default_factory=ForwardConfig)
     """Detection of, and settings for, a camera that travels forward."""
+    intrinsics: IntrinsicsBAConfig | None = None
+    """Unknown intrinsics: the global BAs estimate them from this start (None: they are known)."""
