@@ -41,6 +41,12 @@ SYNTH_CASES = [("handheld", 45.0), ("rotation", 80.0), ("rotation_multi", 60.0),
 # A static camera has no trajectory to align (its degenerate case is in tests/test_calib.py).
 
 
+def _ate(est: np.ndarray, gt: np.ndarray) -> float:
+    """Sim(3)-aligned ATE; without alignment for a camera that only turns (no centres to align)."""
+    still = np.ptp(gt[:, :3, 3], axis=0).max() < 1e-9
+    return float(ate(est, gt, alignment="none" if still else "sim3").rmse)
+
+
 def run_three(tmp: Path, name: str, args: list[str], K: np.ndarray, width: int, gt: np.ndarray) -> dict:
     """Known, auto and auto-from-the-truth runs of one sequence."""
     out = {}
@@ -51,7 +57,7 @@ def run_three(tmp: Path, name: str, args: list[str], K: np.ndarray, width: int, 
         folder = tmp / f"{name}_{key}"
         elapsed = run_cli(args + extra + ["--out", str(folder)])
         _, est = read_tum(folder / "trajectory.tum")
-        res = {"ate_m": float(ate(est, gt[: len(est)]).rmse), "s": elapsed}
+        res = {"ate_m": _ate(est, gt[: len(est)]), "s": elapsed}
         if key != "known":
             calib = json.loads((folder / "run.json").read_text())["calibration"]
             f = calib["intrinsics_input"][0]
