@@ -50,8 +50,9 @@ RUNS = [
     ]),
 ]
 
-# Files that record the run rather than its result (timings, versions, paths).
-SKIP_SUFFIXES = {".mp4", ".json", ".log", ".ply", ".bin", ".db"}
+# Files that record the run rather than its result (timings, versions, paths; report.html
+# shows the timings).
+SKIP_SUFFIXES = {".mp4", ".json", ".log", ".ply", ".bin", ".db", ".html"}
 
 
 def produce(code: Path, out: Path, only: list[str] | None, real: Path) -> int:
