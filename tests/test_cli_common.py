@@ -16,6 +16,7 @@ def test_a_signal_while_writing_leaves_the_old_output(tmp_path, capsys, signum, 
         # A job started in the background of a non-interactive shell (or under nohup)
         # ignores SIGINT, and the commands rightly keep it so.
         pytest.skip(f"{signal.Signals(signum).name} is ignored in this process")
+    found = signal.getsignal(signal.SIGTERM)  # an earlier test's library (Ray) may have set one
     out = tmp_path / "out"
     out.mkdir()
     (out / "run.json").write_text("old")
@@ -29,7 +30,7 @@ def test_a_signal_while_writing_leaves_the_old_output(tmp_path, capsys, signum, 
     assert run_command("wp-test", body) == code
     assert (out / "run.json").read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary left
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL or signum != signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is found  # the handler it found is back
     assert "left as it was" in capsys.readouterr().err
 
 
