@@ -34,6 +34,8 @@ Metrics: Abs.Rel, delta < 1.25, log-RMSE against ground truth with one median-ba
 scale-and-shift per sequence (eval.metrics, MegaSaM protocol), at the ground truth's
 resolution (predictions upsampled bilinearly), of the optimised depth (``_cvd``) and of the
 optimiser's starting depth (``_init``: the initialisation as resampled onto its grid);
+with ``--init wp-pose`` also ``_frame_scale``: each frame first scaled by its median ratio
+to the ground truth (an oracle that takes out the tracker's scale drift along the video);
 temporal consistency with the poses the
 optimiser used (ground truth, or wp-pose's with ``--init wp-pose``) on static ground-truth
 pixels; mesh Chamfer distance (cm) between the TSDF mesh of the
@@ -82,6 +84,17 @@ def _up(maps: np.ndarray, size) -> np.ndarray:
 def _down_mask(mask: np.ndarray, factor: int) -> np.ndarray:
     h, w = mask.shape[1] // factor, mask.shape[2] // factor
     return np.stack([cv2.resize(m.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) for m in mask])
+
+
+def frame_scaled(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``pred [N, H, W]`` with each frame scaled by its median ratio to ``gt`` (valid: gt > 0):
+    the oracle that takes out the poses' scale drift along the video."""
+    out = pred.astype(np.float64, copy=True)
+    for k in range(len(pred)):
+        ok = (gt[k] > 0) & (pred[k] > 0) & np.isfinite(pred[k])
+        if ok.sum() > 10:
+            out[k] *= np.median(gt[k][ok] / pred[k][ok])
+    return out
 
 
 def load_sequence(name: str, args) -> dict:
@@ -241,6 +254,10 @@ def evaluate(name: str, args, cfg: CVDConfig, mesh: bool, work: Path) -> dict:
     for key in ("pose_ate_m", "prior_scale_to_poses"):  # wp-pose only
         if key in r:
             out[key] = r[key]
+    if args.init == "wp-pose":  # the oracle without the tracker's scale drift: one scale per frame
+        for kind, depth in (("init", r["init"]), ("cvd", r["pred"])):
+            m = depth_metrics(frame_scaled(depth, gt), gt, proto)
+            out[f"absrel_{kind}_frame_scale"], out[f"delta125_{kind}_frame_scale"] = m.abs_rel, m.delta1
     if "moving_depth" in r:  # wp-pose only: the masks, before and after the depth stage
         out.update(mask_metrics(r["moving_pose"], r["moving_depth"], seq["dynamic"], gt > 0))
         m_static = depth_metrics(np.where(seq["dynamic"], 0, r["pred"]), np.where(seq["dynamic"], 0, gt), proto)

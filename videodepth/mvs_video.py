@@ -10,10 +10,13 @@ picked among all tracked frames, then:
   when the round trip lands within ``px_tol`` pixels and ``rel_tol`` of the depth. The
   confidence is ``min(1, agreeing / min_agree)`` times a photometric factor (the matching
   cost under ``max_cost``);
-- **fill**: where the confidence is low the disparity comes from the BA disparity,
-  corrected by the log-ratio of stereo to BA on the confident pixels, spread by normalised
-  box filters from fine to coarse (so a confident neighbourhood decides, else the frame's
-  median ratio);
+- **fill**: where the confidence is low the disparity is propagated from the trusted
+  pixels along the image's regions (:func:`videodepth.mvs_fill.propagate_disparity`, an
+  edge-aware thin plate; robust: one reweighting drops trusted pixels that disagree with
+  the fit), clamped to the sweep's range; far from trusted pixels it falls back to the BA
+  disparity corrected by the log-ratio of stereo to BA on the confident pixels, spread by
+  normalised box filters from fine to coarse (so a confident neighbourhood decides, else
+  the frame's median ratio);
 - **refined static probability**: a pixel whose stereo depth the static reconstruction of
   at least ``static_min_agree`` neighbours confirms, with a good photometric match, or
   whose colour the sources warped by the filled static depth reproduce, is static
@@ -38,8 +41,10 @@ from torch import Tensor
 from wildpose.errors import InputError
 
 from .mvs import MVSConfig, box_mean, disparity_range, photometric_residual, plane_sweep
+from .mvs_fill import PropagationConfig, propagate_disparity
 
-__all__ = ["MVSVideoConfig", "MVSVideoResult", "video_mvs", "geometric_agreement", "fill_disparity"]
+__all__ = ["MVSVideoConfig", "MVSVideoResult", "video_mvs", "geometric_agreement", "fill_disparity",
+           "robust_fill"]
 
 
 @dataclass
@@ -55,11 +60,16 @@ class MVSVideoConfig:
         min_agree: agreeing neighbours for full confidence.
         max_cost: matching cost (``1 - ZNCC``) at which the photometric factor of the
             confidence reaches 0 (it is 1 at cost 0, linear in between).
-        keep_cost: the fill keeps the stereo's disparity also without geometric agreement,
-            with weight ``1 - cost / keep_cost`` (a distinct match on a textured static pixel
-            is better than the interpolated BA disparity).
+        keep_cost, keep_weight: the fill trusts the stereo's disparity also without
+            geometric agreement, with weight ``keep_weight * (1 - cost / keep_cost)`` (a
+            distinct match on a static pixel is better than an interpolated one), inside
+            the sweep's range only.
+        propagation: the edge-aware fill (:class:`~videodepth.mvs_fill.PropagationConfig`).
+        robust_rounds, robust_tol: refits of the fill, each dividing a trusted pixel's
+            weight by ``1 + (log(stereo / fit) / robust_tol)^2`` (isolated wrong matches
+            stop pulling their neighbourhood).
         fill_radii: radii (pixels) of the normalised box filters that spread the
-            stereo-to-BA correction into unconfident pixels, fine to coarse.
+            stereo-to-BA correction into the fallback of the fill, fine to coarse.
         fill_support: a radius is used where the confident weight in its window is at
             least this fraction.
         static_min_agree, static_max_cost: a pixel is refined to static when at least this
@@ -80,6 +90,10 @@ class MVSVideoConfig:
     min_agree: int = 1
     max_cost: float = 0.6
     keep_cost: float = 0.5
+    keep_weight: float = 0.3
+    propagation: PropagationConfig = field(default_factory=PropagationConfig)
+    robust_rounds: int = 1
+    robust_tol: float = 0.1
     fill_radii: tuple[int, ...] = (4, 16, 64)
     fill_support: float = 0.1
     static_min_agree: int = 2
@@ -92,6 +106,8 @@ class MVSVideoConfig:
             raise InputError("min_agree and static_min_agree must be >= 1")
         if min(self.px_tol, self.rel_tol, self.max_cost, self.keep_cost) <= 0:
             raise InputError("px_tol, rel_tol, max_cost and keep_cost must be > 0")
+        if not 0 <= self.keep_weight <= 1 or self.robust_rounds < 0 or self.robust_tol <= 0:
+            raise InputError("fill needs 0 <= keep_weight <= 1, robust_rounds >= 0, robust_tol > 0")
 
 
 @dataclass
@@ -180,10 +196,10 @@ def geometric_agreement(disp: Tensor, c2w: Tensor, K, neighbours, px_tol: float,
     return agree, seen
 
 
-def fill_disparity(raw: Tensor, conf: Tensor, keep: Tensor, ba: Tensor, cfg: MVSVideoConfig) -> Tensor:
-    """Disparity ``[h, w]``: the stereo's ``raw`` with weight ``max(conf, keep)``, the rest
-    from the BA disparity ``ba`` corrected by the stereo's log-ratio to it on the confident
-    (``conf``) pixels nearby."""
+def fill_disparity(raw: Tensor, conf: Tensor, ba: Tensor, cfg: MVSVideoConfig) -> Tensor:
+    """Disparity ``[h, w]``: the stereo's ``raw`` with weight ``conf``, the rest from the BA
+    disparity ``ba`` corrected by the stereo's log-ratio to it on the confident pixels
+    nearby (the fallback of :func:`robust_fill`)."""
     w = conf.clamp(0, 1)
     ratio = torch.log(raw.clamp_min(1e-9)) - torch.log(ba.clamp_min(1e-9))
     if float(w.sum()) < 1:
@@ -198,8 +214,23 @@ def fill_disparity(raw: Tensor, conf: Tensor, keep: Tensor, ba: Tensor, cfg: MVS
             spread = box_mean(dev, r) / sw.clamp_min(1e-6)
             corr = torch.where(sw >= cfg.fill_support, med + spread, corr)
     filled = torch.log(ba.clamp_min(1e-9)) + corr
-    w = torch.maximum(w, keep.clamp(0, 1))
     return torch.exp(w * torch.log(raw.clamp_min(1e-9)) + (1 - w) * filled)
+
+
+def robust_fill(guide: Tensor, raw: Tensor, trust: Tensor, fallback: Tensor, bounds: Tensor,
+                cfg: MVSVideoConfig) -> Tensor:
+    """Dense disparity ``[M, h, w]``: the edge-aware fill of the stereo's ``raw`` with
+    per-pixel ``trust`` (``[M, h, w]`` in [0, 1]) over the ``fallback``, refitted
+    ``robust_rounds`` times with the trust of pixels far from the fit reduced, and clamped
+    to each frame's ``bounds`` (``[M, 2]``: far, near disparity)."""
+    far, near = bounds[:, 0, None, None], bounds[:, 1, None, None]
+    trust = trust * ((raw >= far) & (raw <= near))
+    fit = propagate_disparity(guide, raw, trust, fallback, cfg.propagation)
+    log_raw = torch.log(raw.clamp_min(1e-12))
+    for _ in range(cfg.robust_rounds):
+        resid = (log_raw - torch.log(fit.clamp_min(1e-12))) / cfg.robust_tol
+        fit = propagate_disparity(guide, raw, trust / (1 + resid * resid), fallback, cfg.propagation)
+    return torch.minimum(torch.maximum(fit, far), near)
 
 
 def _grey(frame: np.ndarray, dev) -> Tensor:
@@ -253,9 +284,11 @@ def video_mvs(frames: np.ndarray, frame_positions: np.ndarray, c2w: np.ndarray, 
     cost = torch.ones(m, h, w, device=dev)
     ba = _resize(ba_disp, (h, w), dev).clamp_min(1e-9)
     sweep_s = 0.0
+    bounds = torch.zeros(m, 2, device=dev)
     for k, i in enumerate(refs.tolist()):
         src = np.asarray(sources[k], np.int64)
         near, far = disparity_range(ba_disp[k], sc)
+        bounds[k, 0], bounds[k, 1] = far, near
         ts = time.perf_counter()
         if len(src):
             idx = [slot[int(j)] for j in src]
@@ -284,7 +317,9 @@ def video_mvs(frames: np.ndarray, frame_positions: np.ndarray, c2w: np.ndarray, 
     conf = torch.where(confirmed | (static_in >= sc.moving_threshold), conf, torch.zeros_like(conf))
     keep = torch.where(confirmed | (static_in >= sc.moving_threshold), (1 - cost / cfg.keep_cost).clamp(0, 1),
                        torch.zeros_like(cost))
-    filled = torch.stack([fill_disparity(raw[k], conf[k], keep[k], ba[k], cfg) for k in range(m)])
+    fallback = torch.stack([fill_disparity(raw[k], conf[k], ba[k], cfg) for k in range(m)])
+    guide = torch.stack([_grey(frames[slot[i]], dev) for i in refs.tolist()])
+    filled = robust_fill(guide, raw, torch.maximum(conf, cfg.keep_weight * keep), fallback, bounds, cfg)
     # The filled static scene explains a pixel's colour in the sources: static too. On
     # textured pixels only the sources' static pixels count (a slow textured object would
     # match itself); on flat ones, where the flow fails and false alarms repeat in the
