@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from videodepth.cvd import optimize_depth
+from videodepth.metrics import simulate_ba_init
 from videodepth.mvs import MVSConfig, box_mean, plane_sweep, select_sources
 from videodepth.mvs_video import MVSVideoConfig, video_mvs
 from videodepth.pipeline import DepthStageConfig
@@ -142,3 +143,29 @@ def test_prior_weight_and_config_checks(static_scene):
                        prior_weight=-np.ones((3, 4, 4), np.float32))
     with pytest.raises(InputError, match="best_k"):
         MVSConfig(sources=2, best_k=3)
+
+
+def test_fill_beats_the_ba_start_where_the_stereo_is_unsure(static_scene):
+    """The edge-aware fill of the unconfident pixels (from the stereo's trusted neighbours)
+    is closer to the truth there than the BA disparity it falls back to."""
+    seq = static_scene
+    n, h, w = seq.depth.shape
+    ba = simulate_ba_init(seq.depth, factor=8, noise=0.15, scale_jitter=0.1, seed=0)
+    K8 = intrinsics_for_size(seq.intrinsics, (h, w), ba.shape[1:])
+    cfg = MVSVideoConfig()
+    refs = np.arange(n)
+    src = select_sources(seq.c2w, refs, ba, K8, None, cfg.sweep)
+    res = video_mvs(seq.rgb, refs, seq.c2w, refs, src, seq.intrinsics, ba.astype(np.float32),
+                    np.ones((n, 1, 1), np.float32), cfg)
+    ba_up = torch.nn.functional.interpolate(torch.from_numpy(ba)[:, None], size=(h, w), mode="bilinear",
+                                            align_corners=False)[:, 0].numpy()
+    unsure = res.confidence <= 0.5
+    assert unsure.mean() > 0.1
+
+    def err(disp):  # relative depth error after one median scale per frame (BA's jitter out)
+        depth = 1.0 / disp
+        depth = depth * np.median(seq.depth / depth, axis=(1, 2), keepdims=True)
+        return np.abs(depth - seq.depth) / seq.depth
+
+    fill_err, ba_err = np.median(err(res.disparity)[unsure]), np.median(err(ba_up)[unsure])
+    assert fill_err < 0.5 * ba_err

@@ -297,9 +297,11 @@ def photometric_residual(ref: Tensor, srcs: Tensor, src_static: Tensor, rel: Ten
     """How well the static scene at ``disparity [h, w]`` explains the reference's colours.
 
     Each source is warped into the reference with the disparity; its exposure is matched
-    by one gain (median ratio); the residual is ``|mean_r - gain * mean_s|`` of the
-    ``ncc_radius`` windows, and the result is the mean of the best ``best_k`` sources.
-    Unlike ZNCC it also judges flat walls, where a moving object still differs in colour.
+    by one gain (median ratio of the window means); the residual is the window mean of
+    ``|ref - gain * src|`` over the ``ncc_radius`` windows (it judges texture, which a
+    misplaced object does not reproduce, and, unlike ZNCC, also flat walls, where a moving
+    object still differs in colour), and the result is the mean of the best ``best_k``
+    sources.
     Returns the residual ``[h, w]`` (grey units; inf where no source sees the pixel) and the
     number of sources that see it.
     """
@@ -316,7 +318,8 @@ def photometric_residual(ref: Tensor, srcs: Tensor, src_static: Tensor, rel: Ten
     for k in range(len(srcs)):
         ok = valid[k]
         gain = (mu_r[ok] / stats[k, 0][ok].clamp_min(1e-3)).median() if bool(ok.any()) else 1.0
-        res.append(torch.where(ok, (mu_r - gain * stats[k, 0]).abs(), torch.full_like(mu_r, float("inf"))))
+        sad = box_mean((ref - gain * smp[k, 0]).abs(), r)
+        res.append(torch.where(ok, sad, torch.full_like(mu_r, float("inf"))))
     res = torch.stack(res)
     k = min(cfg.best_k, len(srcs))
     best = torch.topk(res, k, dim=0, largest=False).values
