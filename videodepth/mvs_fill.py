@@ -50,6 +50,7 @@ class PropagationConfig:
         iterations: conjugate-gradient iterations per pyramid level.
         levels: pyramid levels (each halves the resolution); the coarsest starts from the
             fallback.
+        batch: frames solved together (bounds memory: about 30 maps of ``batch x h x w``).
     """
 
     smoothness: float = 0.1
@@ -59,12 +60,13 @@ class PropagationConfig:
     edge_floor: float = 1e-3
     iterations: int = 150
     levels: int = 3
+    batch: int = 8
 
     def __post_init__(self) -> None:
         if min(self.smoothness, self.curvature) < 0 or self.fallback <= 0 or self.edge_sigma <= 0:
             raise InputError("propagation needs smoothness, curvature >= 0 and fallback, edge_sigma > 0")
-        if not 0 <= self.edge_floor <= 1 or self.iterations < 1 or self.levels < 1:
-            raise InputError("propagation needs 0 <= edge_floor <= 1, iterations >= 1 and levels >= 1")
+        if not 0 <= self.edge_floor <= 1 or min(self.iterations, self.levels, self.batch) < 1:
+            raise InputError("propagation needs 0 <= edge_floor <= 1 and iterations, levels, batch >= 1")
 
 
 class _System:
@@ -149,6 +151,12 @@ def propagate_disparity(guide: Tensor, disparity: Tensor, weight: Tensor, fallba
     if not guide.shape == disparity.shape == weight.shape == fallback.shape or guide.dim() != 3:
         raise InputError(f"propagate_disparity needs four [M, h, w] maps, got {tuple(guide.shape)}, "
                          f"{tuple(disparity.shape)}, {tuple(weight.shape)}, {tuple(fallback.shape)}")
+    return torch.cat([_propagate(guide[k:k + cfg.batch], disparity[k:k + cfg.batch], weight[k:k + cfg.batch],
+                                 fallback[k:k + cfg.batch], cfg) for k in range(0, len(guide), cfg.batch)])
+
+
+def _propagate(guide: Tensor, disparity: Tensor, weight: Tensor, fallback: Tensor,
+               cfg: PropagationConfig) -> Tensor:
     scale = fallback.flatten(1).median(1).values.clamp_min(1e-12)[:, None, None]
     b = fallback / scale
     c = weight.clamp(0, 1)
