@@ -11,7 +11,11 @@ of the stereo's raw and filled disparity and of its confident pixels (confidence
 with their coverage), with one median scale per sequence (the protocol) and with one per
 frame (what remains when the tracker's scale drift is taken out). ``--gt-poses`` replaces
 the folder's poses by the ground truth, Sim(3)-aligned into the reconstruction, and
-divides the BA disparity by the local ratio of the two trajectories' scales.
+divides the BA disparity by the local ratio of the two trajectories' scales. ``--oracle``
+adds the upper bound of the fill: the same edge-aware fill (at the input resolution) fed the
+*true* disparity (in the stereo's scale) on the pixels the fill trusts, and on the confident
+ones only, so that what the fill loses between trusted pixels is told apart from what the
+stereo gets wrong on them.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from eval.datasets import load  # noqa: E402
 from eval.metrics.trajectory import align_trajectory  # noqa: E402
 from videodepth.inputs import depth_stage_frames, propagate_keyframe_disparity  # noqa: E402
 from videodepth.metrics import local_trajectory_scale  # noqa: E402
+from videodepth.mvs_fill import propagate_disparity  # noqa: E402
 from videodepth.mvs_stage import MVSStageConfig, mvs_start  # noqa: E402
 from wildpose.io.intrinsics import intrinsics_for_size  # noqa: E402
 from wildpose.io.outputs import pose_preprocessor, read_pose_outputs  # noqa: E402
@@ -66,6 +71,8 @@ def main() -> None:
     ap.add_argument("--gt-poses", action="store_true")
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="override MVSVideoConfig fields (sweep.FIELD for MVSConfig's), e.g. sweep.planes=96")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also the fill fed the true disparity on its trusted / confident pixels")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -118,7 +125,30 @@ def main() -> None:
         out[tag] = {"ba": scores(ba_depth, gt, None, per_frame), "stereo_raw": scores(raw, gt, None, per_frame),
                     "stereo_filled": scores(filled, gt, None, per_frame),
                     "stereo_confident": scores(raw, gt, confident, per_frame)}
+    if args.oracle:
+        out["oracle"] = fill_oracle(res, cfg, gt, up, raw, filled, rgb, sel)
     print(json.dumps(out, indent=2) if args.json else out)
+
+
+def fill_oracle(res, cfg: MVSStageConfig, gt: np.ndarray, up, raw: np.ndarray, filled: np.ndarray,
+                rgb: list, sel: np.ndarray) -> dict:
+    """Scores of the edge-aware fill fed the true disparity (scaled into the stereo's unit by
+    the median ratio) on the pixels it trusts (``max(confidence, keep_weight * (1 - cost /
+    keep_cost))``) and on the confident ones only, at the input resolution."""
+    sc = cfg.stereo
+    ok = (gt > 0.1) & (gt < 10)
+    scale = np.median(gt[ok] / raw[ok])
+    truth = np.where(ok, scale / np.where(ok, gt, 1), 0).astype(np.float32)
+    keep = np.clip(1 - res.cost / sc.keep_cost, 0, 1)
+    guide = np.stack([rgb[int(i)].mean(-1) / 255.0 for i in sel]).astype(np.float32)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32))  # noqa: E731
+    out = {}
+    for tag, trust in (("trusted", np.maximum(res.confidence, sc.keep_weight * keep)),
+                       ("confident", res.confidence)):
+        weight = up(trust) * ok
+        fill = propagate_disparity(t(guide), t(truth), t(weight), t(1 / filled), sc.propagation).numpy()
+        out[tag] = {"pixels": float((weight > 0)[ok].mean()), **scores(1 / fill, gt)}
+    return out
 
 
 if __name__ == "__main__":
