@@ -51,6 +51,23 @@ class StartConfig:
     """Levenberg-Marquardt iterations of the refinement with the focal length free."""
     loss_px: float = 1.0
     """Scale (working-resolution pixels) of the robust (soft L1) loss on reprojection errors."""
+    epipolar_px: float = 1.0
+    """Corners off the epipolar geometry (a RANSAC fundamental matrix of the first view and
+    each other view, within this many working-resolution pixels) in any view are dropped
+    before the sweep: they are on moving objects. Not applied when fewer than
+    ``min_tracks`` would remain."""
+    trim_rounds: int = 2
+    """Rounds that drop the corners the best fit does not explain (moving objects, tracks
+    that drifted or jumped) and run the sweep and refinement again on the rest."""
+    trim_factor: float = 3.0
+    """A corner is dropped when its largest reprojection error exceeds this multiple of
+    the median corner's ..."""
+    trim_min_px: float = 2.0
+    """... or this many working-resolution pixels, whichever is larger."""
+    jackknife_grid: int = 3
+    """The focal length's standard deviation is the larger of the Gauss-Newton one and a
+    jackknife's that leaves out the corners of one cell of this grid at a time (0: the
+    Gauss-Newton one alone, which takes the corners' errors as independent)."""
     max_std: float = 0.1
     """Relative standard deviation of the refined focal length above which the views do not
     constrain it: the start is then the hint (or the default field of view)."""
@@ -295,6 +312,61 @@ class _TrackBA:
         return out
 
 
+def _sweep_and_refine(ba: _TrackBA, candidates: np.ndarray, K_of, free_k: int, cfg: StartConfig):
+    """The sweep's best candidate (each from every start of :meth:`_TrackBA.starts`), then
+    refined with ``free_k`` intrinsics variables free: ``_TrackBA.solve``'s result."""
+    best = None
+    for f in candidates:
+        for R, t, rho in ba.starts(K_of(f)):
+            found = ba.solve(R, t, rho, K_of(f), iters=cfg.sweep_iters)
+            if best is None or found[0] < best[0]:
+                best = found
+    return ba.solve(*best[1:5], free_k=free_k, iters=cfg.refine_iters)
+
+
+def _epipolar_inliers(tracks: np.ndarray, px: float) -> np.ndarray:
+    """[n] bool: the corners of tracks [m, n, 2] that a RANSAC fundamental matrix of view 0
+    and view k keeps, for every k (focal-length free, so it screens before the sweep)."""
+    keep = np.ones(tracks.shape[1], bool)
+    for k in range(1, tracks.shape[0]):
+        F, inliers = cv2.findFundamentalMat(tracks[0], tracks[k], cv2.FM_RANSAC, px, 0.999)
+        if F is not None and inliers is not None:
+            keep &= inliers.ravel().astype(bool)
+    return keep
+
+
+def _jackknife_std(ba: _TrackBA, state, size: tuple[int, int], free_k: int, cfg: StartConfig) -> float:
+    """Delete-a-block jackknife standard deviation of the log focal length: the corners are
+    grouped by a ``jackknife_grid`` x ``jackknife_grid`` grid over the first view, and the
+    refinement is repeated without each group. Unlike the Gauss-Newton variance it sees
+    track errors that neighbouring corners share and a misfit of the model."""
+    R, t, rho, K = state
+    g = cfg.jackknife_grid
+    if g < 2:
+        return 0.0
+    H, W = size
+    p0 = ba.obs[0]
+    cell = (np.clip(p0[:, 0] * g // W, 0, g - 1) * g + np.clip(p0[:, 1] * g // H, 0, g - 1)).astype(int)
+    logs = []
+    for c in np.unique(cell):
+        rest = cell != c
+        if rest.sum() < cfg.min_tracks:
+            continue
+        sub = _TrackBA(ba.obs[:, rest], cfg.loss_px)
+        logs.append(math.log(sub.solve(R, t, rho[rest], K, free_k=free_k, iters=cfg.refine_iters)[4][0]))
+    if len(logs) < 2:
+        return math.inf
+    x = np.asarray(logs)
+    return float(np.sqrt((len(x) - 1) / len(x) * ((x - x.mean()) ** 2).sum()))
+
+
+def _consistent(ba: _TrackBA, state, cfg: StartConfig) -> np.ndarray:
+    """[n] bool: the corners whose largest reprojection error over the views is within
+    ``trim_factor`` x the median of those errors (at least ``trim_min_px``)."""
+    err = np.linalg.norm(ba._project(*state)[-1], axis=-1).max(0)
+    return err <= max(cfg.trim_min_px, cfg.trim_factor * float(np.median(err)))
+
+
 def estimate_start(views: CornerViews, size: tuple[int, int], fov_hint_deg: float | None = None,
                    principal_point: bool = False, config: StartConfig | None = None) -> FocalStart:
     """The focal length's start at the working size (H, W) from ``views``: a sweep (or the
@@ -316,20 +388,24 @@ def estimate_start(views: CornerViews, size: tuple[int, int], fov_hint_deg: floa
         log.warning("the first %d frames do not show enough camera motion to estimate the focal "
                     "length: using a %.0f-degree field of view", views.frames, fallback_fov)
         return fallback
-    ba = _TrackBA(tracks, cfg.loss_px)
+    rigid = _epipolar_inliers(tracks, cfg.epipolar_px)
+    if rigid.sum() >= cfg.min_tracks:
+        tracks = tracks[:, rigid]
     if fov_hint_deg is None:
         lo, hi = (focal_for_fov(v, W) for v in reversed(cfg.fov_range_deg))
         candidates = np.exp(np.linspace(np.log(lo), np.log(hi), cfg.steps))
     else:
         candidates = np.array([focal_for_fov(fov_hint_deg, W)])
-    best = None
-    for f in candidates:
-        for R, t, rho in ba.starts(K_of(f)):
-            found = ba.solve(R, t, rho, K_of(f), iters=cfg.sweep_iters)
-            if best is None or found[0] < best[0]:
-                best = found
     free_k = 3 if principal_point else 1
-    cost, R, t, rho, K, info = ba.solve(*best[1:5], free_k=free_k, iters=cfg.refine_iters)
+    ba = _TrackBA(tracks, cfg.loss_px)
+    cost, R, t, rho, K, info = _sweep_and_refine(ba, candidates, K_of, free_k, cfg)
+    for _ in range(cfg.trim_rounds):
+        keep = _consistent(ba, (R, t, rho, K), cfg)
+        if keep.all() or keep.sum() < cfg.min_tracks:
+            break
+        ba = _TrackBA(ba.obs[:, keep], cfg.loss_px)
+        cost, R, t, rho, K, info = _sweep_and_refine(ba, candidates, K_of, free_k, cfg)
+    n = ba.n
     sigma2 = 2.0 * cost / max(2 * (m - 1) * n - 6 * (m - 1) - n - free_k, 1)
     try:
         # Information of the log focal length with the poses eliminated (the scale
@@ -338,6 +414,7 @@ def estimate_start(views: CornerViews, size: tuple[int, int], fov_hint_deg: floa
         std = float(np.sqrt(max(cov[-free_k, -free_k], 0.0)))
     except np.linalg.LinAlgError:
         std = math.inf
+    std = max(std, _jackknife_std(ba, (R, t, rho, K), size, free_k, cfg))
     if not np.isfinite(std) or std > cfg.max_std or not np.all(np.isfinite(K)) or K[0] <= 0:
         log.warning("the camera motion of the first %d frames does not constrain the focal length "
                     "(relative std %.2g): starting from a %.0f-degree field of view; the global "
