@@ -25,16 +25,20 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+from wildpose.runtime import passive_openmp
 
-from eval.metrics.masks import mask_scores
-from eval.metrics.trajectory import ate
-from wildpose.cli.pose import main as wp_pose
-from wildpose.frontend.oracle import GroundTruthFlowOperator
-from wildpose.io import FileDepthPrior, open_source, parse_intrinsics, read_image, read_tum
-from wildpose.pipeline import PoseConfig, estimate_poses, working_preprocessor
-from wildpose.synth import SceneConfig, generate, write_tum
+passive_openmp()  # before torch starts OpenMP, as wp-pose does
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from eval.metrics.masks import mask_scores  # noqa: E402
+from eval.metrics.trajectory import ate  # noqa: E402
+from wildpose.cli.pose import main as wp_pose  # noqa: E402
+from wildpose.frontend.oracle import GroundTruthFlowOperator  # noqa: E402
+from wildpose.io import FileDepthPrior, open_source, parse_intrinsics, read_image, read_tum  # noqa: E402
+from wildpose.pipeline import PoseConfig, estimate_poses, working_preprocessor  # noqa: E402
+from wildpose.synth import SceneConfig, generate, write_tum  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -90,7 +94,8 @@ def hololens(tmp: Path, priors: list[str]) -> dict:
     kf = np.load(out / "poses.npz")["keyframe_indices"]
     res = {"hololens_ate_m": ate(est, gt).rmse, "hololens_kf_ate_m": ate(est[kf], gt[kf]).rmse,
            "hololens_fps": len(gt) / elapsed, "hololens_s": elapsed,
-           "hololens_keyframes": int(len(kf)), "hololens_loop_closures": info["counts"]["loop_closures"]}
+           "hololens_keyframes": int(len(kf)), "hololens_loop_closures": info["counts"]["loop_closures"],
+           "compute": info["compute"]}
     for prior in priors:
         folder = root / "depth"
         if prior == "simulated":

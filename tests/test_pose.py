@@ -14,6 +14,7 @@ from eval.metrics.trajectory import ate
 from wildpose.cli.pose import main as wp_pose
 from wildpose.io import Calibration, frames_from_arrays, read_tum
 from wildpose.pipeline import PoseConfig, estimate_poses
+from wildpose.runtime import available_cores
 from wildpose.synth import SceneConfig, generate, write_tum
 
 
@@ -95,6 +96,13 @@ def test_wp_pose_command_writes_the_output_folder(tmp_path):
     assert info["depth_prior"] is None and "opencv" in info["versions"]
     assert info["blurred_frames"] == [] and info["counts"]["blurred_frames"] == 0
     assert Path(info["input"]["path"]).is_absolute() and "--overwrite" in info["command_line"]
+    # every core by default, for torch and the DIS pool, and run.json says so
+    cores = available_cores()
+    assert info["compute"]["cores_available"] == cores
+    assert info["compute"]["torch_threads"] == cores and info["compute"]["dis_workers"] == cores
+    assert wp_pose(quoted + ["--overwrite", "--threads", "1"]) == 0
+    info = json.loads((out / "run.json").read_text())
+    assert info["compute"]["torch_threads"] == 1 and info["compute"]["dis_workers"] == 1
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(out.stat().st_mode) == 0o777 & ~umask

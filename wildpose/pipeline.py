@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import platform
 import shlex
 import time
@@ -32,7 +33,7 @@ from .io import (
 )
 from .io.config import config_from_mapping
 from .io.intrinsics import AutoIntrinsics, auto_intrinsics, centred_calibration, input_intrinsics
-from .runtime import check_device, logs_above_bars, progress_bar
+from .runtime import available_cores, check_device, logs_above_bars, progress_bar, set_threads
 from .tracker.calibration import CornerViews, StartConfig, estimate_start, focal_for_fov, fov_for_focal
 from .tracker.config import TrackerConfig
 from .tracker.tracker import Tracker, TrackResult
@@ -60,10 +61,9 @@ class PoseConfig:
     device: str = "cpu"
     target_area: int = 384 * 512
     """Working resolution: H * W about this, aspect kept."""
-    threads: int | None = 1
-    """torch intra-op threads on CPU (None: torch's default). The tracker's tensors are small,
-    so one thread loses little, and it avoids the spin-wait stalls of several OpenMP threads
-    on a machine whose cores are busy with other work."""
+    threads: int | None = None
+    """torch intra-op threads on CPU, and the DIS pool's workers unless ``dis.workers`` says
+    otherwise (None: every core this process may run on, ``runtime.available_cores``)."""
     dis: DISConfig = field(default_factory=DISConfig)
     mask: MaskConfig = field(default_factory=MaskConfig)
     calibration: StartConfig = field(default_factory=StartConfig)
@@ -130,8 +130,9 @@ def estimate_poses(source: FrameSource, calib: Calibration | AutoIntrinsics, con
     start from the first frames, refined by the global BAs; the result's ``calibration``
     says what was found, and the returned preprocessor carries the estimate."""
     cfg = config or PoseConfig()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    threads = set_threads(cfg.threads)
+    if cfg.dis.workers is None:
+        cfg = replace(cfg, dis=replace(cfg.dis, workers=threads))
     if preprocessor is None:
         source.check_min_frames(2)
     auto = auto_intrinsics(calib)
@@ -220,6 +221,20 @@ def _track(tracker: Tracker, source, pre, progress: bool) -> TrackResult:
     return result
 
 
+def compute_info(cfg: PoseConfig) -> dict:
+    """What ran where, for run.json: the cores this process may use, torch's intra-op
+    threads, the DIS pool's workers (classical frontend), OpenCV's own threads, OpenMP's
+    wait policy, and the devices of the frontend and of the tracker's BA (the CPU: the
+    tracker's state lives there)."""
+    classical = cfg.frontend == "classical"
+    return {"cores_available": available_cores(), "torch_threads": torch.get_num_threads(),
+            "dis_workers": (cfg.dis.workers or cfg.threads or available_cores()) if classical else None,
+            "opencv_threads": cv2.getNumThreads(),
+            "openmp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
+            "frontend_device": "cpu" if cfg.frontend == "classical" else cfg.device,
+            "ba_device": "cpu"}
+
+
 def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,
              config: PoseConfig | Mapping | None = None, overwrite: bool = False,
              depth_prior: str | Path | DepthPrior | None = None,
@@ -279,6 +294,7 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
         "versions": {"wildpose": __version__, "torch": torch.__version__,
                      "numpy": np.__version__, "opencv": cv2.__version__,
                      "python": platform.python_version()},
+        "compute": compute_info(cfg),
         "timings_s": {"total": elapsed, **result.timings},
         "counts": {"frames": int(len(result.c2w)), "keyframes": int(len(result.keyframe_positions)),
                    "edges": int(len(result.edge_ii)), **result.counts},
