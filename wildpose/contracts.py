@@ -61,15 +61,6 @@ class UpdateOperator(ABC):
         """One refinement given the induced coordinates [E, h, w, 2] and their validity
         [E, h, w]; returns the update and the new per-edge state."""
 
-    def prepare(self, frames_i: Features, frames_j: Features, state: Features, coords: Tensor,
-                valid: Tensor) -> Features:
-        """The per-edge state brought up to date for these coordinates as the next
-        ``update`` would bring it, without the update itself. The tracker passes an edge
-        together with its reverse edge when only one of them is optimised next, so that an
-        operator that computes both at once at the price of one (the classical one's flow
-        pair) does. Nothing by default (a recurrent operator's state only moves by updates)."""
-        return state
-
     def anchor(self, state: Features, which: Tensor) -> Features:
         """Mark the edges where ``which`` [E] (bool) holds as started from verified geometry
         (a revisit placed by keypoints): later updates from the tracker's current, possibly

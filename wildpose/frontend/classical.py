@@ -160,22 +160,14 @@ class DISFlowOperator(UpdateOperator):
     def anchor(self, state: Features, which: Tensor) -> Features:
         return {**state, "anchored": state["anchored"] | which}
 
-    def prepare(self, frames_i: Features, frames_j: Features, state: Features, coords: Tensor,
-                valid: Tensor) -> Features:
-        """Flows for the edges that have none yet, or whose induced coordinates moved more
-        than ``refresh_px`` from those their flow started from (an edge and its reverse
-        share their two DIS calls)."""
+    def update(self, frames_i: Features, frames_j: Features, state: Features, coords: Tensor,
+               valid: Tensor) -> tuple[EdgeUpdate, Features]:
         c = coords.detach().cpu().float()
         v = valid.cpu()
         drift = ((c - state["init"]).norm(dim=-1) * v).sum((1, 2)) / v.sum((1, 2)).clamp(min=1)
         stale = torch.nonzero(~state["computed"] | (drift > self.cfg.refresh_px)).flatten()
         if stale.numel():
             state = self._compute(frames_i, frames_j, c, stale, state)
-        return state
-
-    def update(self, frames_i: Features, frames_j: Features, state: Features, coords: Tensor,
-               valid: Tensor) -> tuple[EdgeUpdate, Features]:
-        state = self.prepare(frames_i, frames_j, state, coords, valid)
         dev, dt = coords.device, coords.dtype
         upd = EdgeUpdate(target=state["target"].to(dev, dt), weight=state["weight"].to(dev, dt),
                          damping=torch.full(coords.shape[:3], self.cfg.damping, device=dev, dtype=dt))

@@ -124,23 +124,9 @@ class Factors:
             store.disps = store.disps.index_copy(0, frames, disps)
         return op, masks, upd
 
-    def prepare(self, select: Tensor) -> None:
-        """Bring the operator state of the graph's edges where ``select`` holds up to date
-        for the current poses and disparities (``UpdateOperator.prepare``)."""
-        g, store = self.graph, self.store
-        ii, jj = g.ii[select], g.jj[select]
-        with self.timers("operator"):
-            proj = projective_transform(store.poses, store.disps, self.K8, ii, jj)
-            op = self.operator.prepare(store.edge_features(ii), store.edge_features(jj),
-                                       {k: v[select] for k, v in g.state.items()}, proj.coords, proj.valid)
-        for k in g.state:
-            g.state[k][select] = op[k]
-
     def rounds(self, iters: int, t0: int, ba: BAConfig, use_prior: bool = True,
-               select: Tensor | None = None, motion_only: bool = False, prepare: Tensor | None = None):
-        """Update rounds over the current graph, or over the edges where ``select`` holds;
-        before each round, the operator state of the edges where ``prepare`` holds too is
-        brought up to date with them (:meth:`prepare`)."""
+               select: Tensor | None = None, motion_only: bool = False):
+        """Update rounds over the current graph, or over the edges where ``select`` holds."""
         g = self.graph
         sel = torch.ones(len(g), dtype=torch.bool) if select is None else select
         if not bool(sel.any()):
@@ -150,11 +136,6 @@ class Factors:
         mk = {k: v[sel] for k, v in g.mask_state.items()}
         masks = None
         for _ in range(iters):
-            if prepare is not None:
-                for k in g.state:
-                    g.state[k][sel] = op[k]
-                self.prepare(prepare | sel)
-                op = {k: v[sel] for k, v in g.state.items()}
             op, masks, _ = self.iterate(ii, jj, op, mk, t0, ba, use_prior, motion_only)
         for k in g.state:
             g.state[k][sel] = op[k]

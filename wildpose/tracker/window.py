@@ -32,11 +32,8 @@ class FrontendWindow:
                               self.beta, cfg.max_edges, fac.existing())
         fac.add_edges(new)
         # Locate the new keyframe first against the older ones, whose disparities are
-        # settled (a PnP-like start), then refine everything in the window. The new
-        # keyframe's out-edges are prepared with its in-edges: the flows of an edge and
-        # its reverse come at the price of one.
-        fac.rounds(cfg.iters_locate, t0=t, ba=cfg.ba, select=fac.graph.jj == t, motion_only=True,
-                   prepare=fac.graph.ii == t)
+        # settled (a PnP-like start), then refine everything in the window.
+        fac.rounds(cfg.iters_locate, t0=t, ba=cfg.ba, select=fac.graph.jj == t, motion_only=True)
         # Edges to keyframes older than the window age out, so without this the window
         # would hold no fixed pose and its pose, scale included, would drift freely.
         oldest = int(torch.minimum(fac.graph.ii, fac.graph.jj).min())
