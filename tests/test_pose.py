@@ -98,11 +98,12 @@ def test_wp_pose_command_writes_the_output_folder(tmp_path):
     assert Path(info["input"]["path"]).is_absolute() and "--overwrite" in info["command_line"]
     # every core by default, for torch and the DIS pool, and run.json says so
     cores = available_cores()
-    assert info["compute"]["cores_available"] == cores
-    assert info["compute"]["torch_threads"] == cores and info["compute"]["dis_workers"] == cores
+    compute = info["compute"]
+    assert compute["cores_available"] == compute["threads"] == compute["torch_threads_after"] == cores
+    assert compute["dis_workers"] == compute["ba_workers"] == cores and compute["torch_threads_tracking"] == 1
     assert wp_pose(quoted + ["--overwrite", "--threads", "1"]) == 0
-    info = json.loads((out / "run.json").read_text())
-    assert info["compute"]["torch_threads"] == 1 and info["compute"]["dis_workers"] == 1
+    compute = json.loads((out / "run.json").read_text())["compute"]
+    assert compute["threads"] == compute["dis_workers"] == compute["ba_workers"] == 1
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(out.stat().st_mode) == 0o777 & ~umask

@@ -15,6 +15,7 @@ from the returned poses and disparities back to targets, weights, damping and th
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -24,6 +25,7 @@ from torch import Tensor
 from ..errors import InputError
 from ..geometry.lie import se3_adjoint, se3_exp, se3_mul
 from ..geometry.projective import perturb_intrinsics, projective_transform, transform
+from ..runtime import available_cores
 from .intrinsics import IntrinsicsBAConfig, IntrinsicsPosterior, edge_intrinsics_terms, solve_with_intrinsics
 from .linear import damp, scatter_blocks_dense, scatter_vectors, solve_dense, solve_sparse
 from .robust import robust_weights
@@ -62,6 +64,10 @@ class BAConfig:
     """"dense", "sparse", or "auto" (sparse for more than ``sparse_min_poses`` free poses
     when no gradient is needed)."""
     sparse_min_poses: int = 64
+    workers: int | None = None
+    """Threads that linearise chunks of the edges at once (None: one per core this process
+    may run on, ``runtime.available_cores``); the chunks change the result only by the
+    rounding of batched products of another size."""
 
 
 def _check(name: str, t: Tensor, shape: tuple, ref: Tensor, finite: bool = True) -> None:
@@ -220,9 +226,32 @@ def _edge_groups(ii: Tensor, n: int) -> tuple[Tensor, list[tuple[Tensor, int, in
 _CHUNK_ELEMENTS = 1 << 20
 
 
-def _chunks(ne: int, hw: int) -> list[slice]:
-    size = max(1, _CHUNK_ELEMENTS // (2 * hw))
+def _chunks(ne: int, hw: int, parts: int = 1) -> list[slice]:
+    """Slices of the ne edges, at most ``_CHUNK_ELEMENTS`` each, and at least ``parts`` of
+    them where there are that many edges (one per linearising thread)."""
+    size = max(1, min(_CHUNK_ELEMENTS // (2 * hw), -(-ne // parts)))
     return [slice(s, min(s + size, ne)) for s in range(0, ne, size)] or [slice(0, 0)]
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _in_threads(fn, items: list, workers: int) -> list:
+    """[fn(item) for item in items], on up to ``workers`` threads (torch releases the GIL in
+    its kernels, so chunks of edges are linearised at once on several cores). The threads
+    take the caller's autograd mode; each chunk's arithmetic is the same as on one thread."""
+    if workers <= 1 or len(items) <= 1:
+        return [fn(item) for item in items]
+    pool = _POOLS.get(workers)
+    if pool is None:
+        pool = _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="ba")
+    grad = torch.is_grad_enabled()
+
+    def run(item):
+        with torch.set_grad_enabled(grad):
+            return fn(item)
+
+    return list(pool.map(run, items))
 
 
 # The pose Jacobian's rows per pixel (channel u, then v) as polynomials in the normalised
@@ -365,8 +394,9 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
     pvar[pose_ids] = torch.arange(num_p, device=dev)
 
     kvars = kcfg.variables if kcfg is not None else 0
-    lin = [_linearise(poses, disps, intrinsics, targets[c], weights[c], ii[c], jj[c],
-                      motion_only, cfg, kvars) for c in _chunks(ne, hw)]
+    workers = cfg.workers or available_cores()
+    lin = _in_threads(lambda c: _linearise(poses, disps, intrinsics, targets[c], weights[c], ii[c], jj[c],
+                                           motion_only, cfg, kvars), _chunks(ne, hw, workers), workers)
     Hjj, vj, adj, Ce, ge, Bj = (_joined(parts) for parts in list(zip(*lin))[:6])
     if kvars:
         Hkk, vk, Hjk, Bk, cost, count = _joined_intrinsics([part[6] for part in lin])

@@ -69,8 +69,9 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
                     help="torch device (cpu, cuda, cuda:1, ...) of the learned frontend and of "
                          "wp-depth's depth optimiser; the classical frontend runs on the CPU")
     ap.add_argument("--threads", type=non_negative_int, default=0,
-                    help="CPU threads for torch and for the classical frontend's DIS pool "
-                         "(default 0: every core this process may run on)")
+                    help="CPU threads: the classical frontend's DIS pool, the BAs' "
+                         "linearising threads, and torch's own pool for the learned frontend "
+                         "and the depth stage (default 0: every core this process may run on)")
     ap.add_argument("--no-masks", action="store_true", help="do not weight BA by motion masks")
     ap.add_argument("--no-loop-closure", action="store_true",
                     help="no loop-closure edges between revisited places")
