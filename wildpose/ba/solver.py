@@ -233,24 +233,13 @@ def _chunks(ne: int, hw: int, parts: int = 1) -> list[slice]:
     return [slice(s, min(s + size, ne)) for s in range(0, ne, size)] or [slice(0, 0)]
 
 
-def _split_groups(groups: list[tuple[Tensor, int, int]], parts: int) -> list[tuple[Tensor, int, int]]:
-    """:func:`_edge_groups`' groups, each cut into up to ``parts`` runs of its frames (a
-    run's out-edges are again a contiguous block)."""
-    out = []
-    for frames, first, c in groups:
-        size = -(-frames.numel() // parts)
-        for a in range(0, frames.numel(), size):
-            out.append((frames[a:a + size], first + a * c, c))
-    return out
-
-
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 
 
 def _in_threads(fn, items: list, workers: int) -> list:
     """[fn(item) for item in items], on up to ``workers`` threads (torch releases the GIL in
-    its kernels, so chunks of edges are linearised, and runs of frames eliminated, at once
-    on several cores). The threads take the caller's autograd mode."""
+    its kernels, so chunks of edges are linearised at once on several cores). The threads
+    take the caller's autograd mode; each chunk's arithmetic is the same as on one thread."""
     if workers <= 1 or len(items) <= 1:
         return [fn(item) for item in items]
     pool = _POOLS.get(workers)
@@ -428,9 +417,8 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
         Bi = -adjT @ Bj
         # Disparity variables are the frames that are the source of an edge, eliminated
         # group by group (frames with equal out-degree, see _edge_groups).
-
-        def eliminate(group):
-            frames, first, c = group
+        eliminated = []
+        for frames, first, c in groups:
             nf = frames.numel()
             edges = slice(first, first + nf * c)
             C = Ce[edges].reshape(nf, c, hw).sum(1) + eta[frames].reshape(nf, hw)
@@ -450,28 +438,21 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
             # of fixed poses (-1) are computed and dropped below.
             S = (B * Q[:, None]) @ B.transpose(1, 2)
             S = S.reshape(nf, c + 1, 6, c + 1, 6).transpose(2, 3).reshape(-1, 6, 6)
-            terms = (bpose[:, :, None].expand(-1, c + 1, c + 1).reshape(-1),
-                     bpose[:, None, :].expand(-1, c + 1, c + 1).reshape(-1), -S,
-                     bpose.reshape(-1), -(B @ (Q * g)[..., None]).reshape(-1, 6))
-            Bkf = kterms = None
+            rows.append(bpose[:, :, None].expand(-1, c + 1, c + 1).reshape(-1))
+            cols.append(bpose[:, None, :].expand(-1, c + 1, c + 1).reshape(-1))
+            blocks.append(-S)
+            vidx.append(bpose.reshape(-1))
+            vvec.append(-(B @ (Q * g)[..., None]).reshape(-1, 6))
+            Bkf = None
             if kvars:
                 # The intrinsics couple with every disparity frame: their Schur terms.
                 Bkf = Bk[edges].reshape(nf, c, kvars, hw).sum(1)
                 BkQ = Bkf * Q[:, None]
-                kterms = (-(B @ BkQ.transpose(1, 2)).reshape(-1, 6, kvars),
-                          (BkQ @ Bkf.transpose(1, 2)).sum(0), (BkQ * g[:, None]).sum((0, 2)))
-            return terms, kterms, (frames, bpose, B, Q, g, Bkf)
-
-        # Each group's frames are eliminated in parts, one thread each.
-        eliminated = []
-        for terms, kterms, kept in _in_threads(eliminate, _split_groups(groups, workers), workers):
-            for out, term in zip((rows, cols, blocks, vidx, vvec), terms):
-                out.append(term)
-            if kterms is not None:
-                kidx.append(kept[1].reshape(-1))
-                kblk.append(kterms[0])
-                Hkk, vk = Hkk - kterms[1], vk - kterms[2]
-            eliminated.append(kept)
+                kidx.append(bpose.reshape(-1))
+                kblk.append(-(B @ BkQ.transpose(1, 2)).reshape(-1, 6, kvars))
+                Hkk = Hkk - (BkQ @ Bkf.transpose(1, 2)).sum(0)
+                vk = vk - (BkQ * g[:, None]).sum((0, 2))
+            eliminated.append((frames, bpose, B, Q, g, Bkf))
 
     rows, cols, blocks = torch.cat(rows), torch.cat(cols), torch.cat(blocks)
     vidx, vvec = torch.cat(vidx), torch.cat(vvec)
