@@ -42,6 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transient", type=non_negative_int, default=d.transient,
                    help="objects that move during part of the sequence only")
     p.add_argument("--pushed", action="store_true", help="add an object pushed with the camera")
+    p.add_argument("--crossing", type=non_negative_int, default=d.crossing,
+                   help="objects crossing the view at constant velocity (walkers, cars)")
+    p.add_argument("--following", type=non_negative_int, default=d.following,
+                   help="objects walking ahead of the camera, which keeps them in view")
+    p.add_argument("--stop-start", type=float, default=d.stop_start,
+                   help="fraction of the time the dynamic and crossing objects stand still "
+                        "(stop-and-start cycles of --stop-period seconds)")
+    p.add_argument("--stop-period", type=positive_float, default=d.stop_period,
+                   help="seconds of one stop-and-start cycle")
     p.add_argument("--static", type=non_negative_int, default=None,
                    help=f"static objects (default {d.static_objects}; 0 in composite mode)")
     p.add_argument("--coverage", type=float, default=d.coverage,
@@ -80,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
                           seed=args.seed, layout=args.layout, motion=args.motion,
                           speed_px=args.speed, dynamic=args.dynamic, transient=args.transient,
                           pushed=args.pushed, static_objects=static, coverage=args.coverage,
+                          crossing=args.crossing, following=args.following,
+                          stop_start=args.stop_start, stop_period=args.stop_period,
                           photometric=PhotometricConfig(exposure=args.exposure, noise=args.noise,
                                                         motion_blur=args.blur,
                                                         jpeg_quality=args.jpeg))

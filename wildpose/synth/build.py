@@ -12,16 +12,20 @@ import torch
 from wildpose.synth.config import SceneConfig
 from wildpose.synth.motion import (
     CameraPath,
+    CrossingMotion,
     FixedMotion,
+    FollowMotion,
     IndependentMotion,
     PushedMotion,
+    RandomProcess,
+    StopStartMotion,
     TransientMotion,
     camera_path,
     make_pose,
     rotation,
 )
 from wildpose.synth.raycast import Primitive, Rays, cast
-from wildpose.synth.scene import Scene, SceneObject, transport
+from wildpose.synth.scene import MOVING_ROLES, Scene, SceneObject, transport
 from wildpose.synth.texture import TextureBank, make_tile
 
 # Keep-out distance between the camera centre and any object surface (metres).
@@ -92,6 +96,10 @@ def _clear(motion, radius: float, place: Placement) -> bool:
     if isinstance(motion, PushedMotion):  # moves with the camera: compare at equal times
         cams = np.stack([c[:3, 3] for c in motion.camera.c2w(ts)])
         dist = np.linalg.norm(centres - cams, axis=1).min()
+    elif isinstance(motion, (CrossingMotion, FollowMotion, StopStartMotion)):
+        # walkers: their paths may cross the camera's, but not at the same time
+        cams = np.stack([np.interp(ts, place.times, place.cam[:, a, 3]) for a in range(3)], -1)
+        dist = np.linalg.norm(centres - cams, axis=1).min()
     else:
         dist = np.linalg.norm(centres[:, None] - place.cam[None, :, :3, 3], axis=-1).min()
     if dist < radius + _CLEARANCE:
@@ -127,7 +135,7 @@ def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: P
     """
     h, w = place.size
     fx = place.intrinsics[0]
-    per_object = cfg.coverage / max(cfg.dynamic, 1)
+    per_object = cfg.coverage / max(cfg.dynamic + cfg.crossing + cfg.following, 1)
     for attempt in range(tries):
         shrink = 0.85 ** (attempt // 10)
         kind = str(rng.choice(["box", "sphere", "cylinder", "slab"]))
@@ -146,6 +154,8 @@ def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: P
             rot = np.stack([np.cross([0.0, 1.0, 0.0], fwd), [0.0, 1.0, 0.0], fwd], axis=1)
             prim_kind = "box"
             motion = PushedMotion(make_pose(rot, centre), camera)
+        elif role in ("crossing", "following"):
+            motion, prim_kind, size, radius = _walker(rng, role, kind, place, camera, per_object, shrink)
         else:
             if role == "dynamic":
                 point, dist = _anchor(rng, place, 0.35, 0.7)
@@ -181,6 +191,9 @@ def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: P
                 omega = vmax / max(radius, 0.05) * rng.uniform(0.2, 0.8)
                 motion = IndependentMotion(pose0, amp, freq, rng.uniform(0, 2 * np.pi, 3),
                                            rng.standard_normal(3), float(omega))
+        if cfg.stop_start > 0 and role in ("dynamic", "crossing"):
+            motion = StopStartMotion(motion, cfg.stop_period, cfg.stop_start,
+                                     float(rng.uniform(0, cfg.stop_period)))
         tile_m = rng.uniform(0.3, 0.8)
         # Texture metres per radian around a cylinder: a whole number of tiles per turn
         # makes the wrap seamless, and it stays so when the size is rescaled later.
@@ -191,6 +204,40 @@ def _make_object(rng: np.random.Generator, role: str, cfg: SceneConfig, place: P
         pattern = str(rng.choice(["noise", "checker", "tiles", "blobs", "bricks"]))
         return SceneObject(prim, motion, role), make_tile(rng, pattern, cfg.texture_size), tile_m
     return None
+
+
+def _walker(rng: np.random.Generator, role: str, kind: str, place: Placement,
+            camera: CameraPath | None, per_object: float, shrink: float):
+    """An upright object that crosses the view or walks ahead of the camera
+    (:class:`CrossingMotion`, :class:`FollowMotion`). Returns (motion, primitive kind,
+    size, radius)."""
+    h, w = place.size
+    fx, fy, cx, cy = place.intrinsics
+    n = len(place.times)
+    k = int(rng.integers(n // 4, max(n // 4 + 1, 3 * n // 4))) if role == "crossing" else 0
+    u, v = rng.uniform(0.4, 0.6) * (w - 1), rng.uniform(0.45, 0.65) * (h - 1)
+    dist = rng.uniform(0.35, 0.7) * place.depth_along(k, u, v)
+    cam = place.cam[k]
+    point = cam[:3, :3] @ (np.array([(u - cx) / fx, (v - cy) / fy, 1.0]) * dist) + cam[:3, 3]
+    radius = max(0.08, dist * np.sqrt(per_object * h * w / np.pi) / fx) * shrink
+    prim_kind, size = _object_shape(rng, "box" if kind == "slab" else kind, radius)
+    # upright in the camera's frame: the object's y axis is the camera's
+    rot = cam[:3, :3] @ rotation(np.array([0.0, 1.0, 0.0]), rng.uniform(0, np.pi))
+    if role == "crossing":
+        duration = max(place.times[-1] - place.times[0], 1e-3)
+        speed = 2.0 * dist * (w / 2) / fx * rng.uniform(0.8, 1.6) / duration
+        velocity = rng.choice([-1.0, 1.0]) * speed * cam[:3, 0]
+        motion = CrossingMotion(make_pose(rot, point - velocity * place.times[k]), velocity)
+    else:
+        if camera is None:
+            raise ValueError("a following object needs the camera path")
+        # the lag: at most a fifth of the distance to the camera at its mean speed
+        travel = np.linalg.norm(np.diff(place.cam[:, :3, 3], axis=0), axis=1).sum()
+        speed = travel / max(place.times[-1] - place.times[0], 1e-3)
+        lag = min(rng.uniform(0.2, 0.6), 0.2 * dist / max(speed, 1e-6))
+        motion = FollowMotion(make_pose(rot, point), camera, float(lag),
+                              RandomProcess.draw(rng, 3, fmin=0.3, fmax=2.0), 0.3 * radius)
+    return motion, prim_kind, size, radius
 
 
 def _coarse(cfg: SceneConfig, intrinsics: np.ndarray, rows: int = 24):
@@ -275,7 +322,8 @@ def draw_objects(cfg: SceneConfig, place: Placement, floor_y: float | None,
     """Draws all objects of a config; appends their textures to ``tiles``/``tile_m``."""
     rng = _rng(cfg.seed, 2)
     roles = (["pushed"] if cfg.pushed else []) + ["static"] * cfg.static_objects \
-        + ["transient"] * cfg.transient + ["dynamic"] * cfg.dynamic
+        + ["transient"] * cfg.transient + ["dynamic"] * cfg.dynamic \
+        + ["crossing"] * cfg.crossing + ["following"] * cfg.following
     objects = []
     for role in roles:
         made = _make_object(rng, role, cfg, place, floor_y, camera, len(tiles))
@@ -291,7 +339,7 @@ def draw_objects(cfg: SceneConfig, place: Placement, floor_y: float | None,
 def dynamic_coverage(scene: Scene, place: Placement, cfg: SceneConfig, samples: int = 8) -> float:
     """Mean fraction of the image covered by the independently moving objects (coarse)."""
     rays, intr, _ = _coarse(cfg, place.intrinsics, rows=32)
-    dyn = torch.tensor([k + 1 for k, o in enumerate(scene.objects) if o.role == "dynamic"])
+    dyn = torch.tensor([k + 1 for k, o in enumerate(scene.objects) if o.role in MOVING_ROLES])
     if dyn.numel() == 0:
         return 0.0
     picks = np.unique(np.linspace(0, len(place.times) - 1, samples).round().astype(int))
@@ -303,7 +351,7 @@ def dynamic_coverage(scene: Scene, place: Placement, cfg: SceneConfig, samples: 
 def calibrate_coverage(scene: Scene, cfg: SceneConfig, place: Placement) -> None:
     """Rescales the independently moving objects towards ``cfg.coverage`` (in place),
     never closer to the camera than the keep-out distance."""
-    dyn = [o for o in scene.objects if o.role == "dynamic"]
+    dyn = [o for o in scene.objects if o.role in MOVING_ROLES]
     for _ in range(2):
         measured = dynamic_coverage(scene, place, cfg)
         if not dyn or measured <= 0:

@@ -68,8 +68,18 @@ class SceneConfig:
         pushed: add one object pushed along with the camera (moves as the camera
             translates, so it looks nearly static in the image).
         static_objects: number of objects that never move.
+        crossing: number of objects that cross the view at constant velocity (upright,
+            like walkers or cars), each passing the image centre at a random time of the
+            middle half of the sequence, at a speed that takes it across the view in about
+            the sequence's length.
+        following: number of objects that walk ahead of the camera, which keeps them in
+            view (a person followed by a handheld camera): they hold their place in the
+            camera's frame of a fraction of a second earlier, and sway.
+        stop_start: fraction of the time the dynamic and crossing objects stand still,
+            in stop-and-start cycles of ``stop_period`` seconds (0 = never stop).
+        stop_period: seconds of one stop-and-start cycle.
         coverage: target mean fraction of the image covered by the independently moving
-            objects (sizes are calibrated; about 0.02 .. 0.5 is reachable).
+            (dynamic, crossing and following) objects (sizes are calibrated; about 0.02 .. 0.5 is reachable).
         object_speed: (min, max) peak speed of independently moving objects in m/s
             (drawn log-uniformly per object: slow to fast).
         texture_size: texels per texture tile side.
@@ -91,6 +101,10 @@ class SceneConfig:
     transient: int = 0
     pushed: bool = False
     static_objects: int = 4
+    crossing: int = 0
+    following: int = 0
+    stop_start: float = 0.0
+    stop_period: float = 1.0
     coverage: float = 0.15
     object_speed: tuple[float, float] = (0.2, 1.2)
     texture_size: int = 256
@@ -111,9 +125,13 @@ class SceneConfig:
             raise InputError(f"motion {self.motion!r} is not one of {CAMERA_MOTIONS}")
         if self.speed_px < 0:
             raise InputError(f"speed_px must be >= 0, got {self.speed_px}")
-        for name in ("dynamic", "transient", "static_objects"):
+        for name in ("dynamic", "transient", "static_objects", "crossing", "following"):
             if getattr(self, name) < 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.stop_start < 1.0:
+            raise InputError(f"stop_start must be in [0, 1), got {self.stop_start}")
+        if self.stop_period <= 0:
+            raise InputError(f"stop_period must be > 0, got {self.stop_period}")
         if not 0.0 < self.coverage <= 0.8:
             raise InputError(f"coverage must be in (0, 0.8], got {self.coverage}")
         lo, hi = self.object_speed

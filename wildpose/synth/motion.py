@@ -294,3 +294,85 @@ class PushedMotion:
     def moving(self, t: float) -> bool:
         dt = 1e-3
         return bool(np.linalg.norm(self._offset(t + dt) - self._offset(t - dt)) > 1e-9)
+
+
+@dataclass
+class CrossingMotion:
+    """Constant velocity, orientation kept: a walker or a car crossing the view.
+
+    Attributes:
+        pose0: ``[4, 4]`` pose at t = 0; velocity: ``[3]`` m/s (world).
+    """
+
+    pose0: np.ndarray
+    velocity: np.ndarray
+
+    def pose(self, t: float) -> np.ndarray:
+        out = self.pose0.copy()
+        out[:3, 3] += self.velocity * t
+        return out
+
+    def moving(self, t: float) -> bool:
+        return bool(np.linalg.norm(self.velocity) > 0)
+
+
+@dataclass
+class FollowMotion:
+    """Walks ahead of the camera, which keeps it in view: the object holds its pose in the
+    camera's frame of ``lag`` seconds earlier, plus a sway of its own (a person followed by
+    a handheld camera). Nearly static in the image, but not rigid with the background.
+
+    Attributes:
+        pose0: ``[4, 4]`` pose at t = 0; camera: the camera path; lag: seconds;
+        sway: unit-RMS 3-D random process; sway_m: its amplitude (m, world).
+    """
+
+    pose0: np.ndarray
+    camera: CameraPath
+    lag: float
+    sway: RandomProcess
+    sway_m: float
+
+    def pose(self, t: float) -> np.ndarray:
+        cam0, cam = self.camera.c2w(np.array([0.0, t - self.lag]))
+        out = cam @ np.linalg.inv(cam0) @ self.pose0
+        out[:3, 3] += self.sway_m * (self.sway(np.array([t]))[0] - self.sway(np.zeros(1))[0])
+        return out
+
+    def moving(self, t: float) -> bool:
+        dt = 1e-3
+        return bool(np.abs(self.pose(t + dt) - self.pose(t - dt)).max() > 1e-9)
+
+
+@dataclass
+class StopStartMotion:
+    """Another motion that pauses: in every ``period`` seconds it stands still for the
+    fraction ``stopped`` of the time, then goes on from where it stopped (its own clock
+    runs only while it moves).
+
+    Attributes:
+        inner: the motion (anything with ``pose(t)`` and ``moving(t)``); period: seconds;
+        stopped: fraction in [0, 1); phase: seconds into the first cycle at t = 0.
+    """
+
+    inner: object
+    period: float
+    stopped: float
+    phase: float
+
+    def _cycle(self, t: float) -> tuple[int, float]:
+        u = t + self.phase
+        n = int(np.floor(u / self.period))
+        return n, u - n * self.period
+
+    def _clock(self, t: float) -> float:
+        go = self.period * (1.0 - self.stopped)
+        n, r = self._cycle(t)
+        n0, r0 = self._cycle(0.0)
+        return (n - n0) * go + min(r, go) - min(r0, go)
+
+    def pose(self, t: float) -> np.ndarray:
+        return self.inner.pose(self._clock(t))
+
+    def moving(self, t: float) -> bool:
+        return self._cycle(t)[1] < self.period * (1.0 - self.stopped) and self.inner.moving(self._clock(t))

@@ -15,15 +15,20 @@ import numpy as np
 import torch
 
 from wildpose.synth.motion import (
+    CrossingMotion,
     FixedMotion,
+    FollowMotion,
     IndependentMotion,
     PushedMotion,
+    StopStartMotion,
     TransientMotion,
 )
 from wildpose.synth.raycast import Hits, Primitive, Rays, cast, surface
 from wildpose.synth.texture import TextureBank
 
-ROLES = ("static", "dynamic", "transient", "pushed")
+ROLES = ("static", "dynamic", "transient", "pushed", "crossing", "following")
+MOVING_ROLES = ("dynamic", "crossing", "following")
+"""The roles of independently moving objects (sized to ``SceneConfig.coverage``)."""
 # Relative depth tolerance of the exact occlusion test (rounding only; geometry is exact).
 _OCCLUSION_RTOL = 1e-3
 
@@ -33,7 +38,8 @@ class SceneObject:
     """A primitive with a motion; ``role`` is one of :data:`ROLES`."""
 
     prim: Primitive
-    motion: FixedMotion | IndependentMotion | TransientMotion | PushedMotion
+    motion: (FixedMotion | IndependentMotion | TransientMotion | PushedMotion | CrossingMotion
+             | FollowMotion | StopStartMotion)
     role: str
 
 

@@ -14,7 +14,7 @@ from wildpose.synth.build import build_scene
 from wildpose.synth.config import PhotometricConfig, SceneConfig
 from wildpose.synth.motion import RandomProcess, smoothstep
 from wildpose.synth.raycast import Rays
-from wildpose.synth.scene import Scene, pair_flow
+from wildpose.synth.scene import MOVING_ROLES, ROLES, Scene, pair_flow
 
 
 @dataclass
@@ -191,8 +191,8 @@ def summarize(seq: SynthSequence) -> dict:
     """Summary numbers of a sequence: object counts per role, dynamic pixel fraction, and
     the mean ground-truth flow between consecutive frames (pixels)."""
     roles = [o.role for o in seq.scene.objects]
-    info = {role: roles.count(role) for role in ("static", "dynamic", "transient", "pushed")}
-    dyn_ids = [k + 1 for k, o in enumerate(seq.scene.objects) if o.role == "dynamic"]
+    info = {role: roles.count(role) for role in ROLES}
+    dyn_ids = [k + 1 for k, o in enumerate(seq.scene.objects) if o.role in MOVING_ROLES]
     info["dynamic_object_fraction"] = float(np.isin(seq.object_ids, dyn_ids).mean())
     info["moving_pixel_fraction"] = float(seq.dynamic_mask.mean())
     picks = np.unique(np.linspace(0, len(seq) - 2, min(3, len(seq) - 1)).round().astype(int)) \

@@ -97,6 +97,7 @@ class Factors:
             proj = projective_transform(store.poses, store.disps, self.K8, ii, jj)
             fi, fj = store.edge_features(ii), store.edge_features(jj)
             upd, op = self.operator.update(fi, fj, op, proj.coords, proj.valid)
+        with self.timers("masks"):
             if self.use_masks:
                 masks = self.masker.mask(fi, fj, mk, upd, proj.coords, proj.valid)
             else:
