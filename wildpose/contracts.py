@@ -76,8 +76,25 @@ class UpdateOperator(ABC):
         return False
 
 
+@dataclass
+class RigidGeometry:
+    """What the rigid coordinates of E edges depend on, for a masker that refits depth.
+
+    disps: [E, h, w] the current disparity of each edge's source pixels.
+    disp_jacobian: [E, h, w, 2] d coords / d disparity of those pixels at the current poses
+        and disparities (the direction and rate at which a pixel's rigid position in frame
+        j moves along its epipolar line as its depth changes).
+    """
+
+    disps: Tensor
+    disp_jacobian: Tensor
+
+
 class MotionMasker(ABC):
     """Per-edge motion mask M_ij [E, h, w] in [0, 1], 1 = static for the pair (i, j)."""
+
+    uses_geometry: bool = False
+    """Whether :meth:`mask` uses its ``geometry`` argument (the caller computes it only then)."""
 
     def encode(self, image: Tensor) -> Features:
         """Per-frame tensors for one keyframe (none by default)."""
@@ -89,9 +106,16 @@ class MotionMasker(ABC):
 
     @abstractmethod
     def mask(self, frames_i: Features, frames_j: Features, state: Features, update: EdgeUpdate,
-             coords: Tensor, valid: Tensor) -> Tensor:
+             coords: Tensor, valid: Tensor, geometry: RigidGeometry | None = None) -> Tensor:
         """The mask for the current edges, given the operator's latest update and the rigid
-        coordinates [E, h, w, 2] of the current poses and disparities."""
+        coordinates [E, h, w, 2] of the current poses and disparities; ``geometry``, where
+        the caller has it, says how those coordinates move with the source disparities."""
+
+    def moving(self, frames_i: Features, masks: Tensor) -> Tensor:
+        """The masks [E, h, w] as a statement about motion, for the outputs (per-frame static
+        probability): by default the masks themselves; a masker may lift cells whose
+        residual is no evidence of motion (where the BA must still not trust the flow)."""
+        return masks
 
     def ba_weight(self, masks: Tensor) -> Tensor:
         """The factor [E, h, w] that multiplies the BA confidence, from the masks [E, h, w]

@@ -6,8 +6,11 @@
   recomputed when the induced flow has moved away from the flow it was initialised with,
   so it follows the BA like the learned operator's iterations do.
 - :class:`ResidualMotionMasker`: a pixel is dynamic for edge (i, j) when the observed flow
-  disagrees with the rigid flow of the current poses and disparities by much more than the
-  edge's robust residual scale; spatially smoothed, re-estimated at every BA iteration.
+  disagrees with the rigid flow of the current poses and disparities (optionally of the
+  disparity that best fits its flows on all edges from frame i), by much more than the edge's robust residual scale;
+  spatially smoothed, re-estimated at every BA iteration. The BA drops every flagged cell;
+  the outputs (per-frame static probability) lift the flagged cells that have no texture,
+  whose flow is a guess rather than evidence of motion.
 """
 
 from __future__ import annotations
@@ -24,12 +27,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..contracts import EdgeUpdate, Features, MotionMasker, UpdateOperator
+from ..contracts import EdgeUpdate, Features, MotionMasker, RigidGeometry, UpdateOperator
 from ..geometry.projective import pixel_grid
 from .dis import check_preset, create_dis, dis_flow, flow_magnitude
-from .features import grey
+from .features import MAP_FACTOR, grey
 
-__all__ = ["DISConfig", "DISFlowOperator", "MaskConfig", "ResidualMotionMasker", "match_exposure"]
+__all__ = ["DISConfig", "DISFlowOperator", "MaskConfig", "ResidualMotionMasker", "cell_texture",
+           "match_exposure", "refit_disparity"]
 
 @dataclass
 class DISConfig:
@@ -258,18 +262,46 @@ class MaskConfig:
     """Exponent of the soft threshold M = 1 / (1 + (r / tau)^sharpness)."""
     min_confidence: float = 0.3
     """Pixels below this flow confidence do not enter the residual scale estimate."""
+    refit_depth: bool = False
+    """Judge each pixel against the rigid flow of the disparity that best explains its flows
+    on all edges leaving its frame (one Gauss-Newton step from the current disparity, poses
+    fixed, disparity kept non-negative) rather than against the current disparity: a static
+    pixel that the masks kept out of the BA has a stale disparity, which would keep it
+    flagged; a moving one has no single depth that fits all its flows."""
+    refit_damping: float = 1e-2
+    """Damping of that step ((1/8 px per unit disparity)^2): a pixel without parallax keeps
+    its disparity."""
+    texture_scale: float = 0.004
+    """Grey gradient (intensity per working pixel) in a 1/8-res cell's weakest direction at
+    which a flagged cell counts half as moving in :meth:`ResidualMotionMasker.moving`: in a
+    cell without texture in some direction, DIS's flow along it is a guess (the aperture
+    problem), so its residual is no evidence of motion. 0 = no texture test."""
 
 
 class ResidualMotionMasker(MotionMasker):
-    """Motion mask from the disagreement of observed and rigid flow (1 = static)."""
+    """Motion mask from the disagreement of observed and rigid flow (1 = static).
+
+    Per-frame features: ``texture`` [h, w], the grey gradient in each 1/8-res cell's weakest
+    direction (square root of the structure tensor's smaller eigenvalue)."""
 
     def __init__(self, config: MaskConfig | None = None):
         self.cfg = config or MaskConfig()
 
+    @property
+    def uses_geometry(self) -> bool:
+        return self.cfg.refit_depth
+
+    def encode(self, image: Tensor) -> Features:
+        return {"texture": cell_texture(image)}
+
     def mask(self, frames_i: Features, frames_j: Features, state: Features, update: EdgeUpdate,
-             coords: Tensor, valid: Tensor) -> Tensor:
-        res = (update.target - coords).norm(dim=-1)  # [E, h, w]
+             coords: Tensor, valid: Tensor, geometry: RigidGeometry | None = None) -> Tensor:
         conf = update.weight.mean(-1)
+        rigid = coords
+        if geometry is not None and self.cfg.refit_depth and "frame_index" in frames_i:
+            rigid = refit_disparity(coords, update.target, conf * valid, geometry,
+                                    frames_i["frame_index"], self.cfg.refit_damping)
+        res = (update.target - rigid).norm(dim=-1)  # [E, h, w]
         # Spatial coherence: moving objects are regions, flow noise is not. A median keeps
         # the regions' borders where they are (a mean spreads them by a cell).
         res = _median3x3(res)
@@ -278,10 +310,45 @@ class ResidualMotionMasker(MotionMasker):
         tau = (self.cfg.k_sigma * sigma).clamp(min=self.cfg.min_threshold)
         return 1.0 / (1.0 + (res / tau[:, None, None]) ** self.cfg.sharpness)
 
+    def moving(self, frames_i: Features, masks: Tensor) -> Tensor:
+        # A flagged cell without texture is flow DIS could not pin down, not motion: the
+        # BA still drops it (ba_weight), the outputs lift it towards static.
+        if "texture" not in frames_i or self.cfg.texture_scale <= 0:
+            return masks
+        t2 = frames_i["texture"].to(masks) ** 2
+        return 1.0 - (1.0 - masks) * t2 / (t2 + self.cfg.texture_scale ** 2)
+
     def ba_weight(self, masks: Tensor) -> Tensor:
         # BA also drops one cell around moving regions: object borders mix both motions.
         # The masks themselves (the per-frame output) keep the objects' extent.
         return _min3x3(masks)
+
+
+def cell_texture(image: Tensor) -> Tensor:
+    """[3, H, W] in [0, 1] -> [H/8, W/8]: the grey gradient (per pixel) in each 8x8 cell's
+    weakest direction, the square root of the smaller eigenvalue of the cell's mean
+    structure tensor (0 on a flat cell and along a straight edge)."""
+    g = grey(image)[None, None]
+    gx = F.pad(g[..., :, 2:] - g[..., :, :-2], (1, 1, 0, 0)) / 2
+    gy = F.pad(g[..., 2:, :] - g[..., :-2, :], (0, 0, 1, 1)) / 2
+    a, b, c = F.avg_pool2d(torch.cat([gx * gx, gy * gy, gx * gy], 1), MAP_FACTOR)[0]
+    low = (a + b) / 2 - torch.sqrt(((a - b) / 2) ** 2 + c ** 2)
+    return low.clamp(min=0).sqrt()
+
+
+def refit_disparity(coords: Tensor, target: Tensor, weight: Tensor, geometry: RigidGeometry,
+                    source: Tensor, damping: float) -> Tensor:
+    """Rigid coordinates [E, h, w, 2] after one Gauss-Newton step on each source pixel's
+    disparity over all the edges that leave the same frame (``source`` [E], its input
+    index), poses fixed, weighted by ``weight`` [E, h, w]; the disparity stays >= 0."""
+    jac = geometry.disp_jacobian.to(coords)
+    _, group = torch.unique(source, return_inverse=True)
+    n = int(group.max()) + 1 if group.numel() else 0
+    shape = (n,) + coords.shape[1:3]
+    num = coords.new_zeros(shape).index_add(0, group, weight * (jac * (target - coords)).sum(-1))
+    den = coords.new_zeros(shape).index_add(0, group, weight * (jac * jac).sum(-1))
+    step = torch.maximum((num / (den + damping))[group], -geometry.disps.to(coords))
+    return coords + jac * step[..., None]
 
 
 def _min3x3(x: Tensor) -> Tensor:

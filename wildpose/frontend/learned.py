@@ -38,7 +38,7 @@ import torch.nn.functional as F
 import torch.utils.checkpoint
 from torch import Tensor
 
-from ..contracts import DepthPrior, EdgeUpdate, Features, MotionMasker, UpdateOperator
+from ..contracts import DepthPrior, EdgeUpdate, Features, MotionMasker, RigidGeometry, UpdateOperator
 from ..errors import InputError, MissingInputError, MissingPackageError
 from ..nets.checkpoint import (
     CheckpointMismatchError,
@@ -298,7 +298,7 @@ class LearnedMotionMasker(MotionMasker):
         return {"mask": torch.cat(masks)}
 
     def mask(self, frames_i: Features, frames_j: Features, state: Features, update: EdgeUpdate,
-             coords: Tensor, valid: Tensor) -> Tensor:
+             coords: Tensor, valid: Tensor, geometry: RigidGeometry | None = None) -> Tensor:
         return _need(state, "mask", "LearnedMotionMasker.mask").to(coords.dtype)
 
 

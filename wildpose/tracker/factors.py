@@ -8,11 +8,18 @@ import torch
 from torch import Tensor
 
 from ..ba import BAConfig, bundle_adjust, bundle_adjust_intrinsics
-from ..contracts import MotionMasker, UpdateOperator
+from ..contracts import MotionMasker, RigidGeometry, UpdateOperator
 from ..geometry.projective import projective_transform
 from .graph import FrameGraph
 from .keyframes import KeyframeStore
 from .state import Timers
+
+
+def rigid_geometry(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor, jj: Tensor) -> RigidGeometry:
+    """The source disparities and d coords / d disparity of edges (ii, jj) (poses [N, 7],
+    disps [N, h, w]), for the masker."""
+    jd = projective_transform(poses, disps, intrinsics, ii, jj, jacobians=True).Jd
+    return RigidGeometry(disps=disps[ii], disp_jacobian=jd.permute(0, 2, 3, 1))
 
 
 class Factors:
@@ -99,7 +106,9 @@ class Factors:
             upd, op = self.operator.update(fi, fj, op, proj.coords, proj.valid)
         with self.timers("masks"):
             if self.use_masks:
-                masks = self.masker.mask(fi, fj, mk, upd, proj.coords, proj.valid)
+                geo = rigid_geometry(store.poses, store.disps, self.K8, ii, jj) \
+                    if self.masker.uses_geometry else None
+                masks = self.masker.mask(fi, fj, mk, upd, proj.coords, proj.valid, geo)
             else:
                 masks = torch.ones_like(upd.weight[..., 0])
         with self.timers("ba"):

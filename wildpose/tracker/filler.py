@@ -27,6 +27,7 @@ from ..geometry.lie import se3_exp, se3_inv, se3_log, se3_mul, se3_to_matrix
 from ..geometry.projective import pixel_grid, projective_transform
 from ..io.diskmaps import DiskMaps
 from .config import FillerConfig
+from .factors import rigid_geometry
 from .keyframes import KeyframeStore
 
 
@@ -113,7 +114,7 @@ def fill_trajectory(store: KeyframeStore, operator: UpdateOperator, masker: Moti
     kf_frames = np.array(store.frame_index)
     kf_ts = np.array(store.timestamp)
     kf_c2w = se3_to_matrix(se3_inv(store.poses)).double().numpy()
-    kf_static = _keyframe_static(store, edges)
+    kf_static = _keyframe_static(store, edges, masker)
     for k, f in enumerate(kf_frames):
         c2w[order[f]] = kf_c2w[k]
         static_prob[order[f]] = kf_static[k]
@@ -135,13 +136,15 @@ def fill_trajectory(store: KeyframeStore, operator: UpdateOperator, masker: Moti
     return out
 
 
-def _keyframe_static(store: KeyframeStore, edges) -> np.ndarray:
-    """Per keyframe, the most static of its out-edges' final motion masks (1 where it has none)."""
+def _keyframe_static(store: KeyframeStore, edges, masker: MotionMasker) -> np.ndarray:
+    """Per keyframe, the most static of its out-edges' final motion masks (as
+    ``masker.moving`` states them; 1 where it has none)."""
     n = len(store)
     out = np.ones((n, store.h, store.w), dtype=np.float32)
     if edges is None or edges[2] is None:
         return out
     ii, _, masks = edges
+    masks = masker.moving(store.edge_features(ii), masks)
     # A keyframe pixel is static if one of its edges explains it rigidly: the others may
     # see it occluded or leaving the view, where the flow has nothing to match.
     best = torch.full((n, store.h, store.w), -1.0).scatter_reduce(
@@ -194,7 +197,8 @@ def _fill_batch(store, operator, masker, batch, kf_frames, kf_ts, order, out: Fi
     def update():
         proj = projective_transform(poses, disps, store.intrinsics, ii, jj)
         upd, state = operator.update(fi, fj, op, proj.coords, proj.valid)
-        masks = (masker.mask(fi, fj, mk, upd, proj.coords, proj.valid) if use_masks
+        geo = rigid_geometry(poses, disps, store.intrinsics, ii, jj) if masker.uses_geometry else None
+        masks = (masker.mask(fi, fj, mk, upd, proj.coords, proj.valid, geo) if use_masks
                  else torch.ones_like(upd.weight[..., 0]))
         return upd, state, masks
 
@@ -214,7 +218,7 @@ def _fill_batch(store, operator, masker, batch, kf_frames, kf_ts, order, out: Fi
         out.interpolated = (out.interpolated or 0) + int((~refined).sum())
     # The masks of the poses kept.
     upd, op, masks = update()
-    probs = splat_dynamic(masks, upd.target, h, w, jj - nu, nbatch)
+    probs = splat_dynamic(masker.moving(fi, masks), upd.target, h, w, jj - nu, nbatch)
     mats = se3_to_matrix(se3_inv(poses[nu:])).double().numpy()
     for b, (f, _, _) in enumerate(batch):
         out.c2w[order[f]] = mats[b]
