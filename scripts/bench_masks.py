@@ -142,7 +142,9 @@ def composite_run(work: Path, name: str, root: Path, frames: int, fps: float, ki
                      "--threads", str(threads), "--overwrite", "--out", str(scene)]) != 0:
             raise RuntimeError(f"wp-synth failed for {scene.name}")
     out = scene.with_name(scene.name + "_pose")
-    elapsed = run_pose([str(scene / "rgb"), *intrinsics_args(root), "--out", str(out)], threads)
+    elapsed = None
+    if not (out / "trajectory.tum").exists():
+        elapsed = run_pose([str(scene / "rgb"), *intrinsics_args(root), "--out", str(out)], threads)
     _, gt = read_tum(scene / "groundtruth.txt")
     _, est = read_tum(out / "trajectory.tum")
     files = sorted((scene / "masks").glob("*.png"), key=lambda p: float(p.stem))  # timestamps
@@ -180,8 +182,9 @@ def main() -> int:
                     help="frames of each composite from the start of the video (KITTI: at most 51)")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--work", type=Path, default=None,
-                    help="keep composites and outputs here, reusing composites and clean runs "
-                         "found there (default: a temporary folder)")
+                    help="keep composites and outputs here, reusing the composites and wp-pose "
+                         "outputs found there: empty it after changing the code (default: a "
+                         "temporary folder)")
     ap.add_argument("--full-clean", action="store_true",
                     help="also track the whole clean hololens video (373 frames) for the "
                          "false-positive share")
