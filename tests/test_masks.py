@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from wildpose.contracts import EdgeUpdate, RigidGeometry
-from wildpose.frontend.classical import ResidualMotionMasker, cell_texture, refit_disparity
+from wildpose.frontend.classical import MaskConfig, ResidualMotionMasker, cell_texture, refit_disparity
 from wildpose.geometry.projective import pixel_grid, projective_transform
 from wildpose.synth import SceneConfig, generate
 from wildpose.synth.motion import CrossingMotion, StopStartMotion
@@ -85,11 +85,12 @@ def test_flat_regions_flagged_for_the_ba_are_not_called_moving():
     upd = EdgeUpdate(target=target, weight=weight, damping=torch.zeros(1, h, w))
     fi, fj = {"texture": cell_texture(a)[None]}, {"texture": cell_texture(b)[None]}
     valid = torch.ones(1, h, w, dtype=torch.bool)
-    masker = ResidualMotionMasker()
+    masker = ResidualMotionMasker(MaskConfig(texture_scale=0.004, texture_window=1))
     bare = masker.mask(fi, fj, {}, upd, coords, valid)
     assert (bare[0] < 0.5)[flat].float().mean() > 0.3  # the residual flags the flat part
     assert (masker.ba_weight(bare)[0] < 0.5)[flat].float().mean() > 0.3  # the BA drops it
     flagged = masker.moving(fi, bare)[0] < 0.5  # the outputs do not call it moving
+    assert bool(((ResidualMotionMasker().moving(fi, bare) < 0.5) == (bare < 0.5)).all())  # off by default
     assert flagged[flat].float().mean() < 0.03, float(flagged[flat].float().mean())
     iou = (flagged & moving).sum() / (flagged | moving).sum()
     assert iou > 0.6, float(iou)

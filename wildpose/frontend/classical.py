@@ -271,11 +271,15 @@ class MaskConfig:
     refit_damping: float = 1e-2
     """Damping of that step ((1/8 px per unit disparity)^2): a pixel without parallax keeps
     its disparity."""
-    texture_scale: float = 0.004
+    texture_scale: float = 0.0
     """Grey gradient (intensity per working pixel) in a 1/8-res cell's weakest direction at
     which a flagged cell counts half as moving in :meth:`ResidualMotionMasker.moving`: in a
     cell without texture in some direction, DIS's flow along it is a guess (the aperture
-    problem), so its residual is no evidence of motion. 0 = no texture test."""
+    problem), so its residual is no evidence of motion. 0 = no texture test (the default:
+    it also lifts the flat faces of moving objects)."""
+    texture_window: int = 3
+    """Odd width (cells) of the neighbourhood whose strongest texture counts for a cell: the
+    flat inside of a textured object is found from its borders, a blank wall is not."""
 
 
 class ResidualMotionMasker(MotionMasker):
@@ -315,7 +319,8 @@ class ResidualMotionMasker(MotionMasker):
         # BA still drops it (ba_weight), the outputs lift it towards static.
         if "texture" not in frames_i or self.cfg.texture_scale <= 0:
             return masks
-        t2 = frames_i["texture"].to(masks) ** 2
+        k = self.cfg.texture_window
+        t2 = F.max_pool2d(frames_i["texture"].to(masks)[:, None], k, 1, k // 2)[:, 0] ** 2
         return 1.0 - (1.0 - masks) * t2 / (t2 + self.cfg.texture_scale ** 2)
 
     def ba_weight(self, masks: Tensor) -> Tensor:
