@@ -26,6 +26,8 @@ marked moving. Every number comes from the files wp-pose wrote.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import resource
 import sys
@@ -137,9 +139,11 @@ def composite_run(work: Path, name: str, root: Path, frames: int, fps: float, ki
                   seed: int, threads: int) -> dict:
     scene = work / f"{name}_{kind}_s{seed}_{frames}"
     if not (scene / "info.json").exists():
-        if wp_synth(["--composite", str(root), "--frames", str(frames), "--fps", str(fps),
-                     "--dynamic", "0", *KINDS[kind], "--seed", str(seed), "--no-video",
-                     "--threads", str(threads), "--overwrite", "--out", str(scene)]) != 0:
+        with contextlib.redirect_stdout(io.StringIO()):  # wp-synth prints a summary line
+            code = wp_synth(["--composite", str(root), "--frames", str(frames), "--fps", str(fps),
+                             "--dynamic", "0", *KINDS[kind], "--seed", str(seed), "--no-video",
+                             "--threads", str(threads), "--overwrite", "--out", str(scene)])
+        if code != 0:
             raise RuntimeError(f"wp-synth failed for {scene.name}")
     out = scene.with_name(scene.name + "_pose")
     elapsed = None
