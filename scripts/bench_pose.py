@@ -25,20 +25,16 @@ import tempfile
 import time
 from pathlib import Path
 
-from wildpose.runtime import passive_openmp
+import numpy as np
+import torch
 
-passive_openmp()  # before torch starts OpenMP, as wp-pose does
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from eval.metrics.masks import mask_scores  # noqa: E402
-from eval.metrics.trajectory import ate  # noqa: E402
-from wildpose.cli.pose import main as wp_pose  # noqa: E402
-from wildpose.frontend.oracle import GroundTruthFlowOperator  # noqa: E402
-from wildpose.io import FileDepthPrior, open_source, parse_intrinsics, read_image, read_tum  # noqa: E402
-from wildpose.pipeline import PoseConfig, estimate_poses, working_preprocessor  # noqa: E402
-from wildpose.synth import SceneConfig, generate, write_tum  # noqa: E402
+from eval.metrics.masks import mask_scores
+from eval.metrics.trajectory import ate
+from wildpose.cli.pose import main as wp_pose
+from wildpose.frontend.oracle import GroundTruthFlowOperator
+from wildpose.io import FileDepthPrior, open_source, parse_intrinsics, read_image, read_tum
+from wildpose.pipeline import PoseConfig, estimate_poses, working_preprocessor
+from wildpose.synth import SceneConfig, generate, write_tum
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -47,21 +43,10 @@ POSE_OPTIONS: list[str] = []
 """wp-pose options added to every run of the bench (set from ``--flow-resolution``)."""
 
 
-CPU_S: dict[str, float] = {}
-"""Processor seconds (all threads, user + system) of the latest :func:`run_cli`, under "last":
-on a shared machine the fair measure of a run's cost, beside its wall time."""
-
-
-def _cpu_s() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
 def run_cli(args: list[str]) -> float:
-    t, c = time.perf_counter(), _cpu_s()
+    t = time.perf_counter()
     if wp_pose(args + POSE_OPTIONS + ["--quiet"]) != 0:
         raise RuntimeError(f"wp-pose failed: {args}")
-    CPU_S["last"] = _cpu_s() - c
     return time.perf_counter() - t
 
 
@@ -105,9 +90,7 @@ def hololens(tmp: Path, priors: list[str]) -> dict:
     kf = np.load(out / "poses.npz")["keyframe_indices"]
     res = {"hololens_ate_m": ate(est, gt).rmse, "hololens_kf_ate_m": ate(est[kf], gt[kf]).rmse,
            "hololens_fps": len(gt) / elapsed, "hololens_s": elapsed,
-           "hololens_keyframes": int(len(kf)), "hololens_loop_closures": info["counts"]["loop_closures"],
-           "hololens_cpu_s": CPU_S["last"], "hololens_timings_s": info["timings_s"],
-           "compute": info["compute"]}
+           "hololens_keyframes": int(len(kf)), "hololens_loop_closures": info["counts"]["loop_closures"]}
     for prior in priors:
         folder = root / "depth"
         if prior == "simulated":
@@ -206,7 +189,7 @@ def kitti(tmp: Path, draw: int = 0) -> dict:
         _, est = read_tum(out / "trajectory.tum")
         by_range[rng] = ate(est, gt[a:b]).rmse
         if rng == "0:51":
-            res.update(kitti_ate_m=by_range[rng], kitti_fps=(b - a) / elapsed, kitti_cpu_s=CPU_S["last"])
+            res.update(kitti_ate_m=by_range[rng], kitti_fps=(b - a) / elapsed)
     return {**res, "kitti_ate_m_by_range": by_range,
             "kitti_ate_m_median_of_ranges": float(np.median(list(by_range.values())))}
 
@@ -289,8 +272,6 @@ def main() -> int:
                        static_mask_penalties=penalties,
                        synthetic="240x320, 90 frames, handheld; dynamic: 3 objects, 30 % coverage")
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out["load_average"] = [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]] \
-        if Path("/proc/loadavg").is_file() else None
     print(json.dumps(out) if args.json else json.dumps(out, indent=1))
     return 0
 

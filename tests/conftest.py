@@ -16,18 +16,6 @@ def shared_data() -> Path:
 def pytest_configure(config):
     # Test problems are small: one intra-op thread avoids thread-pool stalls on a shared
     # 2-core machine (benchmarks in scripts/ use every core).
-    from wildpose.runtime import passive_openmp
-
-    passive_openmp()
-    import torch
-
-    torch.set_num_threads(1)
-
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Back to one intra-op thread after a test whose pipeline took every core (its default)."""
-    yield
     import torch
 
     torch.set_num_threads(1)

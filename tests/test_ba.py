@@ -274,28 +274,3 @@ def test_damping_scale_scales_eta_and_speeds_up_weakly_observed_disparities():
     _, d_damped = solve(EXACT, eta)
     err = lambda d: float(((d - pb.disps) / pb.disps).abs().median())  # noqa: E731
     assert err(d_s) < 0.2 * err(d_damped), f"{err(d_s)} vs {err(d_damped)}"
-
-
-@pytest.mark.parametrize("robust", ["none", "huber"])
-def test_structured_linearisation_matches_the_dense_jacobians(robust):
-    # The solver's products from the pose Jacobian's structure must give the normal
-    # equations' terms of the dense per-pixel Jacobians, in float64 to rounding, with
-    # some pixels invalid (behind the camera) and random confidences.
-    import wildpose.ba.solver as solver
-
-    pb = make_problem(8, 24, seed=5)
-    p0, d0 = pb.perturbed(seed=2, trans=0.2, rot_deg=10)
-    g = torch.Generator().manual_seed(1)
-    weights = torch.rand(pb.targets.shape, generator=g, dtype=torch.float64)
-    targets = pb.targets + 0.5 * torch.randn(pb.targets.shape, generator=g, dtype=torch.float64)
-    cfg = BAConfig(robust=robust, min_depth=0.9)
-    for motion_only in (False, True):
-        args = (p0, d0, pb.intrinsics, targets, weights, pb.ii, pb.jj, motion_only, cfg)
-        dense, structured = solver._linearise_dense(*args), solver._linearise_structured(*args)
-        for a, b in zip(dense[:6], structured[:6]):
-            if a is None:
-                assert b is None
-            else:
-                assert a.shape == b.shape and torch.allclose(a, b, rtol=1e-10, atol=1e-12)
-    proj = projective_transform(p0, d0, pb.intrinsics, pb.ii, pb.jj, min_depth=0.9)
-    assert 0 < int((~proj.valid).sum()) < proj.valid.numel() // 2  # some pixels drop out

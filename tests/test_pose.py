@@ -14,7 +14,6 @@ from eval.metrics.trajectory import ate
 from wildpose.cli.pose import main as wp_pose
 from wildpose.io import Calibration, frames_from_arrays, read_tum
 from wildpose.pipeline import PoseConfig, estimate_poses
-from wildpose.runtime import available_cores
 from wildpose.synth import SceneConfig, generate, write_tum
 
 
@@ -96,14 +95,6 @@ def test_wp_pose_command_writes_the_output_folder(tmp_path):
     assert info["depth_prior"] is None and "opencv" in info["versions"]
     assert info["blurred_frames"] == [] and info["counts"]["blurred_frames"] == 0
     assert Path(info["input"]["path"]).is_absolute() and "--overwrite" in info["command_line"]
-    # every core by default, for torch and the DIS pool, and run.json says so
-    cores = available_cores()
-    compute = info["compute"]
-    assert compute["cores_available"] == compute["threads"] == compute["torch_threads_after"] == cores
-    assert compute["dis_workers"] == compute["ba_workers"] == cores and compute["torch_threads_tracking"] == 1
-    assert wp_pose(quoted + ["--overwrite", "--threads", "1"]) == 0
-    compute = json.loads((out / "run.json").read_text())["compute"]
-    assert compute["threads"] == compute["dis_workers"] == compute["ba_workers"] == 1
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(out.stat().st_mode) == 0o777 & ~umask

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 from wildpose.cli.common import HelpFormatter, positive_int, run_command
 from wildpose.errors import WildPoseError
-from wildpose.runtime import passive_openmp, tune_allocator
+from wildpose.runtime import tune_allocator
 
 from .cvd_config import CVDConfig
 from .options import DEFAULT_COLMAP_POINTS, DEFAULT_DEPTH_INIT, DEFAULT_DEPTH_RESOLUTION, DEPTH_INITS, DEPTH_RESOLUTIONS
@@ -99,7 +99,6 @@ def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     tune_allocator()
-    passive_openmp()
     command = ["wp-depth", *(sys.argv[1:] if argv is None else argv)]
     return run_command("wp-depth", lambda: _run(args, command),
                        errors=(WildPoseError, OSError, ImportError))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
 import platform
 import shlex
 import time
@@ -33,7 +32,7 @@ from .io import (
 )
 from .io.config import config_from_mapping
 from .io.intrinsics import AutoIntrinsics, auto_intrinsics, centred_calibration, input_intrinsics
-from .runtime import available_cores, check_device, logs_above_bars, progress_bar, set_threads, torch_threads
+from .runtime import check_device, logs_above_bars, progress_bar
 from .tracker.calibration import CornerViews, StartConfig, estimate_start, focal_for_fov, fov_for_focal
 from .tracker.config import TrackerConfig
 from .tracker.tracker import Tracker, TrackResult
@@ -61,14 +60,10 @@ class PoseConfig:
     device: str = "cpu"
     target_area: int = 384 * 512
     """Working resolution: H * W about this, aspect kept."""
-    threads: int | None = None
-    """CPU threads (None: every core this process may run on, ``runtime.available_cores``):
-    the DIS pool's workers and the BAs' linearising threads (unless ``dis.workers`` or the
-    BA configs' ``workers`` say otherwise), and torch's intra-op pool outside the classical
-    frontend's tracking (the learned frontend's networks, the depth stage after)."""
-    tracker_torch_threads: int = 1
-    """torch's intra-op threads while the classical frontend tracks, where the DIS pool and
-    the BAs' linearising threads use the cores: more would only compete with them."""
+    threads: int | None = 1
+    """torch intra-op threads on CPU (None: torch's default). The tracker's tensors are small,
+    so one thread loses little, and it avoids the spin-wait stalls of several OpenMP threads
+    on a machine whose cores are busy with other work."""
     dis: DISConfig = field(default_factory=DISConfig)
     mask: MaskConfig = field(default_factory=MaskConfig)
     calibration: StartConfig = field(default_factory=StartConfig)
@@ -135,8 +130,8 @@ def estimate_poses(source: FrameSource, calib: Calibration | AutoIntrinsics, con
     start from the first frames, refined by the global BAs; the result's ``calibration``
     says what was found, and the returned preprocessor carries the estimate."""
     cfg = config or PoseConfig()
-    threads = set_threads(cfg.threads)
-    cfg = _with_workers(cfg, threads)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     if preprocessor is None:
         source.check_min_frames(2)
     auto = auto_intrinsics(calib)
@@ -154,30 +149,11 @@ def estimate_poses(source: FrameSource, calib: Calibration | AutoIntrinsics, con
         tracker_cfg = replace(cfg.tracker, intrinsics=replace(cfg.tracker.intrinsics or IntrinsicsBAConfig(),
                                                               variables=3 if auto.principal_point else 1))
     tracker = Tracker(intrinsics, pre.working_size, operator, masker, depth_prior, tracker_cfg)
-    with logs_above_bars(), torch_threads(tracking_torch_threads(cfg)):
+    with logs_above_bars():
         result = _track(tracker, source, pre, progress)
     if auto is None:
         return result, pre
     return result, _calibrated(cfg, auto, source, pre, result, start, start_s)
-
-
-def _with_workers(cfg: PoseConfig, threads: int) -> PoseConfig:
-    """``cfg`` with ``threads`` workers for the DIS pool and the BAs where they say None."""
-    def ba(b):
-        return b if b.workers is not None else replace(b, workers=threads)
-
-    t = cfg.tracker
-    tracker = replace(t, window=replace(t.window, ba=ba(t.window.ba)), backend=replace(t.backend, ba=ba(t.backend.ba)))
-    dis = cfg.dis if cfg.dis.workers is not None else replace(cfg.dis, workers=threads)
-    return replace(cfg, tracker=tracker, dis=dis)
-
-
-def tracking_torch_threads(cfg: PoseConfig) -> int:
-    """torch's intra-op threads while the tracker runs: ``tracker_torch_threads`` for the
-    classical frontend, all of ``threads`` for the learned one's networks."""
-    if cfg.frontend == "classical":
-        return cfg.tracker_torch_threads
-    return cfg.threads or available_cores()
 
 
 def _provisional(cfg: PoseConfig, auto: AutoIntrinsics, source: FrameSource) -> Calibration:
@@ -244,24 +220,6 @@ def _track(tracker: Tracker, source, pre, progress: bool) -> TrackResult:
     return result
 
 
-def compute_info(cfg: PoseConfig) -> dict:
-    """What ran where, for run.json: the cores this process may use and the threads asked
-    for, torch's intra-op threads while tracking and after it, the DIS pool's workers
-    (classical frontend), the BAs' linearising threads, OpenCV's own threads, OpenMP's
-    wait policy, and the devices of the frontend and of the tracker's BA (the CPU: the
-    tracker's state lives there)."""
-    threads = cfg.threads or available_cores()
-    return {"cores_available": available_cores(), "threads": threads,
-            "torch_threads_tracking": tracking_torch_threads(cfg),
-            "torch_threads_after": torch.get_num_threads(),
-            "dis_workers": (cfg.dis.workers or threads) if cfg.frontend == "classical" else None,
-            "ba_workers": cfg.tracker.window.ba.workers or threads,
-            "opencv_threads": cv2.getNumThreads(),
-            "openmp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
-            "frontend_device": "cpu" if cfg.frontend == "classical" else cfg.device,
-            "ba_device": "cpu"}
-
-
 def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distortion=None,
              config: PoseConfig | Mapping | None = None, overwrite: bool = False,
              depth_prior: str | Path | DepthPrior | None = None,
@@ -321,7 +279,6 @@ def run_pose(frames, intrinsics, out_dir: str | Path, *, timestamps=None, distor
         "versions": {"wildpose": __version__, "torch": torch.__version__,
                      "numpy": np.__version__, "opencv": cv2.__version__,
                      "python": platform.python_version()},
-        "compute": compute_info(cfg),
         "timings_s": {"total": elapsed, **result.timings},
         "counts": {"frames": int(len(result.c2w)), "keyframes": int(len(result.keyframe_positions)),
                    "edges": int(len(result.edge_ii)), **result.counts},

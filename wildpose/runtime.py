@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
-import os
 import platform
 import sys
 
@@ -31,56 +29,6 @@ def tune_allocator() -> bool:
     # 1 GiB: no tensor of ours reaches it; the trim threshold keeps the freed top of the
     # heap mapped as well.
     return bool(mallopt(_M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
-
-
-def available_cores() -> int:
-    """CPU cores this process may run on (its affinity mask, which a container's or
-    ``taskset``'s limit narrows), at least 1."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):  # no affinity call (macOS, Windows)
-        return max(1, os.cpu_count() or 1)
-
-
-def passive_openmp() -> bool:
-    """Let idle OpenMP threads (torch's intra-op pool) sleep at once instead of spinning,
-    unless ``OMP_WAIT_POLICY`` is set already. Returns True when the policy is passive.
-
-    The tracker alternates short torch operations with waits for other work (DIS flows
-    on a thread pool, Python bookkeeping). Spinning threads take the cores from that
-    work, and on a machine whose cores are shared they wait for descheduled partners: a
-    window BA on two threads then costs four times the CPU of one thread, against 1.1
-    times passive. It only takes effect before OpenMP starts (the first ``import torch``).
-    """
-    if "OMP_WAIT_POLICY" not in os.environ and "torch" not in sys.modules:
-        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
-    return os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE"
-
-
-def set_threads(threads: int | None) -> int:
-    """Size torch's intra-op pool: ``threads``, or every core this process may run on
-    (:func:`available_cores`) when None or 0. Returns the count in effect."""
-    import torch
-
-    n = threads or available_cores()
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
-    return n
-
-
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """A context with torch's intra-op pool at ``n`` threads, back to its size before after."""
-    import torch
-
-    before = torch.get_num_threads()
-    if n != before:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if torch.get_num_threads() != before:
-            torch.set_num_threads(before)
 
 
 def check_device(name: str) -> str:

@@ -15,7 +15,6 @@ from the returned poses and disparities back to targets, weights, damping and th
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -23,9 +22,8 @@ import torch
 from torch import Tensor
 
 from ..errors import InputError
-from ..geometry.lie import se3_adjoint, se3_exp, se3_mul
-from ..geometry.projective import perturb_intrinsics, projective_transform, transform
-from ..runtime import available_cores
+from ..geometry.lie import se3_exp, se3_mul
+from ..geometry.projective import perturb_intrinsics, projective_transform
 from .intrinsics import IntrinsicsBAConfig, IntrinsicsPosterior, edge_intrinsics_terms, solve_with_intrinsics
 from .linear import damp, scatter_blocks_dense, scatter_vectors, solve_dense, solve_sparse
 from .robust import robust_weights
@@ -64,10 +62,6 @@ class BAConfig:
     """"dense", "sparse", or "auto" (sparse for more than ``sparse_min_poses`` free poses
     when no gradient is needed)."""
     sparse_min_poses: int = 64
-    workers: int | None = None
-    """Threads that linearise chunks of the edges at once (None: one per core this process
-    may run on, ``runtime.available_cores``); the chunks change the result only by the
-    rounding of batched products of another size."""
 
 
 def _check(name: str, t: Tensor, shape: tuple, ref: Tensor, finite: bool = True) -> None:
@@ -226,103 +220,13 @@ def _edge_groups(ii: Tensor, n: int) -> tuple[Tensor, list[tuple[Tensor, int, in
 _CHUNK_ELEMENTS = 1 << 20
 
 
-def _chunks(ne: int, hw: int, parts: int = 1) -> list[slice]:
-    """Slices of the ne edges, at most ``_CHUNK_ELEMENTS`` each, and at least ``parts`` of
-    them where there are that many edges (one per linearising thread)."""
-    size = max(1, min(_CHUNK_ELEMENTS // (2 * hw), -(-ne // parts)))
+def _chunks(ne: int, hw: int) -> list[slice]:
+    size = max(1, _CHUNK_ELEMENTS // (2 * hw))
     return [slice(s, min(s + size, ne)) for s in range(0, ne, size)] or [slice(0, 0)]
-
-
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-
-
-def _in_threads(fn, items: list, workers: int) -> list:
-    """[fn(item) for item in items], on up to ``workers`` threads (torch releases the GIL in
-    its kernels, so chunks of edges are linearised at once on several cores). The threads
-    take the caller's autograd mode; each chunk's arithmetic is the same as on one thread."""
-    if workers <= 1 or len(items) <= 1:
-        return [fn(item) for item in items]
-    pool = _POOLS.get(workers)
-    if pool is None:
-        pool = _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="ba")
-    grad = torch.is_grad_enabled()
-
-    def run(item):
-        with torch.set_grad_enabled(grad):
-            return fn(item)
-
-    return list(pool.map(run, items))
-
-
-# The pose Jacobian's rows per pixel (channel u, then v) as polynomials in the normalised
-# coordinates x, y of the pixel in j and its disparity over depth dz, times fx (u) or fy (v):
-# u: (dz, 0, -x dz, -x y, 1 + x^2, -y), v: (0, dz, -y dz, -(1 + y^2), x y, x).
-# Each channel has five non-zero components, at these positions of the six.
-_U_ROWS, _V_ROWS = (0, 2, 3, 4, 5), (1, 2, 3, 4, 5)
 
 
 def _linearise(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, cfg: BAConfig,
                kvars: int = 0):
-    """:func:`_linearise_dense`'s terms; without intrinsics variables by the Jacobian's
-    structure (:func:`_linearise_structured`), which does the same sums in fewer passes
-    over the pixels."""
-    if kvars:
-        return _linearise_dense(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, cfg, kvars)
-    return _linearise_structured(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, cfg)
-
-
-def _linearise_structured(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, cfg: BAConfig):
-    """The terms of :func:`_linearise_dense` without intrinsics variables, from the
-    Jacobian's structure (``_U_ROWS``): per channel a [E, 6, hw] map of its five non-zero
-    components and its residual, never the [E, 6, 2hw] Jacobian, its weighted copy and
-    their product with the disparity Jacobian."""
-    ne = ii.shape[0]
-    hw = disps.shape[1] * disps.shape[2]
-    tr = transform(poses, disps, intrinsics, ii, jj, cfg.min_depth)
-    x, y, iz = tr.x, tr.y, tr.iz
-    r = targets.reshape(ne, hw, 2) - torch.stack([tr.u, tr.v], -1)  # [E, hw, 2]
-    wt = weights.reshape(ne, hw, 2) * tr.valid[..., None] * cfg.weight_scale
-    if cfg.robust != "none":
-        wt = wt * robust_weights(r, cfg.robust, cfg.robust_scale)
-    ru, rv = r.unbind(-1)
-    wu, wv = wt.unbind(-1)
-    dz = tr.d * iz
-    xy = x * y
-    # Each channel's components (times fx or fy) with its residual as a sixth row: one
-    # batched product gives the channel's Hessian block and gradient together.
-    Au = torch.stack([dz, -x * dz, -xy, 1 + x * x, -y, ru], 1)  # [E, 6, hw]
-    Av = torch.stack([dz, -y * dz, -(1 + y * y), xy, x, rv], 1)
-    wAu, wAv = Au * wu[:, None], Av * wv[:, None]
-    Gu, Gv = wAu @ Au.transpose(1, 2), wAv @ Av.transpose(1, 2)  # [E, 6, 6]
-    fx, fy = tr.fx[..., None], tr.fy[..., None]  # [E, 1, 1]
-    Hjj = _embed(Gu[:, :5, :5] * fx ** 2, _U_ROWS) + _embed(Gv[:, :5, :5] * fy ** 2, _V_ROWS)
-    vu, vv = Gu[:, :5, 5] * tr.fx, Gv[:, :5, 5] * tr.fy
-    vj = torch.cat([vu[:, :1], vv[:, :1], vu[:, 1:] + vv[:, 1:]], 1)
-    adj = se3_adjoint(tr.Gij)
-    if motion_only:
-        return Hjj, vj, adj, None, None, None, None
-    tx, ty, tz = tr.t[:, 0], tr.t[:, 1], tr.t[:, 2]
-    Jdu = (tx - x * tz) * iz * tr.fx
-    Jdv = (ty - y * tz) * iz * tr.fy
-    wJdu, wJdv = wu * Jdu, wv * Jdv
-    Ce = wJdu * Jdu + wJdv * Jdv
-    ge = wJdu * ru + wJdv * rv
-    Bu = wAu[:, :5] * (Jdu * tr.fx)[:, None]
-    Bv = wAv[:, :5] * (Jdv * tr.fy)[:, None]
-    Bj = torch.cat([Bu[:, :1], Bv[:, :1], Bu[:, 1:] + Bv[:, 1:]], 1)
-    return Hjj, vj, adj, Ce, ge, Bj, None
-
-
-def _embed(block: Tensor, rows: tuple[int, ...]) -> Tensor:
-    """[E, 5, 5] -> [E, 6, 6] with the block at ``rows`` x ``rows``, zeros elsewhere."""
-    idx = torch.tensor(rows, device=block.device)
-    out = block.new_zeros(block.shape[0], 6, 6)
-    out[:, idx[:, None], idx] = block
-    return out
-
-
-def _linearise_dense(poses, disps, intrinsics, targets, weights, ii, jj, motion_only, cfg: BAConfig,
-                     kvars: int = 0):
     """Per-edge terms of the normal equations for a chunk of edges: Hjj [E, 6, 6], vj [E, 6],
     the adjoints [E, 6, 6] that give the i-blocks (Ji = -Jj adj), and, unless motion_only
     (then None), the disparity terms Ce, ge [E, hw] and the coupling Bj [E, 6, hw] of the
@@ -394,9 +298,8 @@ def _gauss_newton_step(poses, disps, intrinsics, targets, weights, eta, ii, jj, 
     pvar[pose_ids] = torch.arange(num_p, device=dev)
 
     kvars = kcfg.variables if kcfg is not None else 0
-    workers = cfg.workers or available_cores()
-    lin = _in_threads(lambda c: _linearise(poses, disps, intrinsics, targets[c], weights[c], ii[c], jj[c],
-                                           motion_only, cfg, kvars), _chunks(ne, hw, workers), workers)
+    lin = [_linearise(poses, disps, intrinsics, targets[c], weights[c], ii[c], jj[c],
+                      motion_only, cfg, kvars) for c in _chunks(ne, hw)]
     Hjj, vj, adj, Ce, ge, Bj = (_joined(parts) for parts in list(zip(*lin))[:6])
     if kvars:
         Hkk, vk, Hjk, Bk, cost, count = _joined_intrinsics([part[6] for part in lin])

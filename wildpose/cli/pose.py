@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 from .. import __version__
 from ..errors import WildPoseError
-from ..runtime import passive_openmp, tune_allocator
+from ..runtime import tune_allocator
 from .common import HelpFormatter, non_negative_int, positive_float, positive_int, run_command
 
 if TYPE_CHECKING:
@@ -68,10 +68,8 @@ def add_input_arguments(ap: argparse.ArgumentParser, input_required: bool = True
     ap.add_argument("--device", default="cpu",
                     help="torch device (cpu, cuda, cuda:1, ...) of the learned frontend and of "
                          "wp-depth's depth optimiser; the classical frontend runs on the CPU")
-    ap.add_argument("--threads", type=non_negative_int, default=0,
-                    help="CPU threads: the classical frontend's DIS pool, the BAs' "
-                         "linearising threads, and torch's own pool for the learned frontend "
-                         "and the depth stage (default 0: every core this process may run on)")
+    ap.add_argument("--threads", type=non_negative_int, default=1,
+                    help="CPU threads for torch (0: as many as torch picks)")
     ap.add_argument("--no-masks", action="store_true", help="do not weight BA by motion masks")
     ap.add_argument("--no-loop-closure", action="store_true",
                     help="no loop-closure edges between revisited places")
@@ -166,7 +164,6 @@ def run(args, command: list[str]) -> Path:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     tune_allocator()
-    passive_openmp()
 
     def body() -> int:
         t = time.perf_counter()

@@ -29,7 +29,6 @@ from torch import Tensor
 
 from ..contracts import EdgeUpdate, Features, MotionMasker, RigidGeometry, UpdateOperator
 from ..geometry.projective import pixel_grid
-from ..runtime import available_cores
 from .dis import check_preset, create_dis, dis_flow, flow_magnitude
 from .features import MAP_FACTOR, grey
 
@@ -62,10 +61,9 @@ class DISConfig:
     (other edges always take the recomputed flow: they must follow the geometry)."""
     damping: float = 1e-3
     """Constant disparity damping eta."""
-    workers: int | None = None
+    workers: int = 2
     """Edges whose flows are computed concurrently (one DIS instance per thread; OpenCV
-    releases the GIL, so two cores compute two pairs at once); None: one per core this
-    process may run on (``runtime.available_cores``)."""
+    releases the GIL, so two cores compute two pairs at once)."""
     match_exposure: bool = False
     """Give DIS each pair's second image at the first one's exposure (:func:`match_exposure`);
     the confidence keeps the raw images. For cameras that change their exposure from frame
@@ -124,12 +122,10 @@ class DISFlowOperator(UpdateOperator):
             value = getattr(self.cfg, name)
             if value not in (1, 2, 4) and not (name == "forward_downsample" and value is None):
                 raise ValueError(f"DISConfig.{name} must be 1, 2 or 4, got {value}")
-        if self.cfg.workers is not None and self.cfg.workers < 1:
+        if self.cfg.workers < 1:
             raise ValueError(f"DISConfig.workers must be at least 1, got {self.cfg.workers}")
-        self.workers = self.cfg.workers or available_cores()
-        """The DIS pool's size."""
         self._local = threading.local()
-        self._executor = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
+        self._executor = ThreadPoolExecutor(self.cfg.workers) if self.cfg.workers > 1 else None
         self._pool = 8 // self.cfg.downsample  # flow pixels per 1/8-res cell
 
     def _dis(self):

@@ -20,8 +20,7 @@ from torch import Tensor
 from .lie import quat_to_matrix, se3_adjoint, se3_inv, se3_mul
 
 __all__ = ["pixel_grid", "pixel_rays", "backproject", "project", "Projection",
-           "projective_transform", "Transformed", "transform", "induced_flow", "INTRINSICS_VARIABLES",
-           "perturb_intrinsics"]
+           "projective_transform", "induced_flow", "INTRINSICS_VARIABLES", "perturb_intrinsics"]
 
 INTRINSICS_VARIABLES = ("log_focal", "cx", "cy")
 """The intrinsics variables of :func:`projective_transform`'s ``Jk``, in order: the log of a
@@ -109,55 +108,6 @@ class Projection(NamedTuple):
         return -torch.einsum("emchw,emk->ekchw", self.Jj, self.adj)
 
 
-class Transformed(NamedTuple):
-    """The pixels of keyframe ii[e] carried into keyframe jj[e] (:func:`transform`), the
-    quantities that the projection and its Jacobians are made of; per pixel [E, h*w]:
-
-    x, y: normalised coordinates X / Z, Y / Z in j; iz: 1 / Z; d: disparity in i;
-    u, v: pixel coordinates in j; valid: Z > min_depth.
-    Per edge: R [E, 3, 3], t [E, 3, 1] of G_ij = G_j G_i^-1 (Gij [E, 7]), intrinsics of j
-    fx, fy [E, 1]; rays [E or 1, 3, h*w] the source pixels' rays.
-    """
-
-    x: Tensor
-    y: Tensor
-    iz: Tensor
-    d: Tensor
-    u: Tensor
-    v: Tensor
-    valid: Tensor
-    Gij: Tensor
-    R: Tensor
-    t: Tensor
-    fx: Tensor
-    fy: Tensor
-    rays: Tensor
-
-
-def transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor, jj: Tensor,
-              min_depth: float = 0.2) -> Transformed:
-    """Carry every pixel of keyframe ii[e] into keyframe jj[e] (arguments as
-    :func:`projective_transform`)."""
-    e = ii.shape[0]
-    h, w = disps.shape[-2:]
-    Gij = se3_mul(poses[jj], se3_inv(poses[ii]))  # [E, 7]
-    Ki = intrinsics if intrinsics.dim() == 1 else intrinsics[ii]
-    Kj = intrinsics if intrinsics.dim() == 1 else intrinsics[jj]
-    d = disps[ii].reshape(e, 1, h * w)
-    R = quat_to_matrix(Gij[:, 3:7])
-    t = Gij[:, :3, None]  # [E, 3, 1]
-    rays = pixel_rays(h, w, Ki)
-    Xj = R @ rays + t * d  # [E, 3, hw]
-    fx, fy, cx, cy = [c.reshape(-1, 1) for c in Kj.unbind(-1)]
-    X, Y, Z = Xj.unbind(1)
-    valid = Z > min_depth
-    z = torch.where(Z.abs() < 1e-6, torch.full_like(Z, 1e-6), Z)
-    iz = 1.0 / z
-    x, y = X * iz, Y * iz
-    return Transformed(x, y, iz, d[:, 0], fx * x + cx, fy * y + cy, valid, Gij, R, t,
-                       fx.expand(e, 1), fy.expand(e, 1), rays)
-
-
 def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
                          jj: Tensor, jacobians: bool = False,
                          min_depth: float = 0.2, intrinsics_vars: int = 0) -> Projection:
@@ -180,14 +130,25 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
     """
     e = ii.shape[0]
     h, w = disps.shape[-2:]
-    tr = transform(poses, disps, intrinsics, ii, jj, min_depth)
-    x, y, iz, fx, fy, R, t, rays = tr.x, tr.y, tr.iz, tr.fx, tr.fy, tr.R, tr.t, tr.rays
-    valid = tr.valid.reshape(e, h, w)
-    coords = torch.stack([tr.u, tr.v], dim=-1).reshape(e, h, w, 2)
+    Gij = se3_mul(poses[jj], se3_inv(poses[ii]))  # [E, 7]
+    Ki = intrinsics if intrinsics.dim() == 1 else intrinsics[ii]
+    Kj = intrinsics if intrinsics.dim() == 1 else intrinsics[jj]
+    d = disps[ii].reshape(e, 1, h * w)
+    R = quat_to_matrix(Gij[:, 3:7])
+    t = Gij[:, :3, None]  # [E, 3, 1]
+    rays = pixel_rays(h, w, Ki)
+    Xj = R @ rays + t * d  # [E, 3, hw]
+    fx, fy, cx, cy = [c.reshape(-1, 1) for c in Kj.unbind(-1)]
+    X, Y, Z = Xj.unbind(1)
+    valid = (Z > min_depth).reshape(e, h, w)
+    z = torch.where(Z.abs() < 1e-6, torch.full_like(Z, 1e-6), Z)
+    iz = 1.0 / z
+    x, y = X * iz, Y * iz
+    coords = torch.stack([fx * x + cx, fy * y + cy], dim=-1).reshape(e, h, w, 2)
     if not jacobians:
         return Projection(coords, valid)
 
-    dz = tr.d * iz
+    dz = d[:, 0] * iz
     o = torch.zeros_like(x)
     fxx, fyy = fx * x, fy * y
     # d coords / d xi_j for X_j <- exp(xi_j) X_j, xi = (rho, phi); per xi component (u, v).
@@ -197,7 +158,7 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
     Jd = torch.stack([(fx * tx - fxx * tz) * iz, (fy * ty - fyy * tz) * iz], dim=1)
     Jk = _intrinsics_jacobian(R, rays, x, y, iz, fx, fy, intrinsics_vars).reshape(
         e, intrinsics_vars, 2, h, w) if intrinsics_vars else None
-    return Projection(coords, valid, Jj, Jd.reshape(e, 2, h, w), se3_adjoint(tr.Gij), Jk)
+    return Projection(coords, valid, Jj, Jd.reshape(e, 2, h, w), se3_adjoint(Gij), Jk)
 
 
 def _intrinsics_jacobian(R, rays, x, y, iz, fx, fy, count: int) -> Tensor:
