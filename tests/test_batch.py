@@ -245,12 +245,19 @@ def test_ctrl_c_cancels_the_running_videos_and_leaves_no_partial_folder(videos, 
     src, K = videos
     out = tmp_path / "batch"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    run = subprocess.Popen([sys.executable, "-m", "videodepth.batch.cli", str(src), "--out", str(out),
+    # A command started from a terminal gets Ctrl-C as KeyboardInterrupt; one started in the
+    # background of a script (`cmd &`, nohup), as this test's own process may have been,
+    # inherits SIGINT ignored, and wp-batch rightly keeps it so. The child is given the
+    # terminal's disposition whatever this process has.
+    foreground = ("import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                  "runpy.run_module('videodepth.batch.cli', run_name='__main__')")
+    run = subprocess.Popen([sys.executable, "-c", foreground, str(src), "--out", str(out),
                             "--intrinsics", *K, *FAST, "--no-progress"], env=env, start_new_session=True,
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 300
-        while not (out.is_dir() and any(e.startswith(".") for e in os.listdir(out))):
+        # A video's temporary folder (.NAME.partial-*), not the ledger's temporary file.
+        while not (out.is_dir() and any(".partial-" in e for e in os.listdir(out))):
             assert run.poll() is None and time.monotonic() < deadline, "no video was seen running"
             time.sleep(0.05)
         os.killpg(run.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends
