@@ -2,6 +2,7 @@
 
     python scripts/bench_masks.py --json [--only hololens kitti] [--kinds crossing following ...]
                                          [--seeds 0 1] [--frames 60] [--work DIR] [--full-clean]
+                                         [--oracle-masks]
 
 ``wp-synth --composite`` inserts rendered moving objects into real static posed video
 (../shared/data): hololens-000 (handheld indoor, sensor depth) and kitti-06-first51
@@ -21,6 +22,10 @@ object), pooled precision and recall, ATE with the objects and ATE of the same r
 without them (tracked once per sequence), and the share of the run spent on the masks.
 The clean run also gives the false-positive share: the fraction of pixels of a static video
 marked moving. Every number comes from the files wp-pose wrote.
+
+``--oracle-masks`` also tracks every composite with the exact masks in place of the
+masker's (:class:`~wildpose.frontend.oracle.GroundTruthMasker`, through ``estimate_poses``):
+``oracle_ate_m`` is then the error of everything but the masks, the tracker's own share.
 """
 
 from __future__ import annotations
@@ -43,7 +48,9 @@ from eval.metrics.masks import mask_scores
 from eval.metrics.trajectory import ate
 from wildpose.cli.pose import main as wp_pose
 from wildpose.cli.synth import main as wp_synth
-from wildpose.io import read_image, read_tum
+from wildpose.frontend.oracle import GroundTruthMasker
+from wildpose.io import open_source, parse_intrinsics, read_image, read_tum
+from wildpose.pipeline import PoseConfig, estimate_poses, working_preprocessor
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -135,8 +142,23 @@ def clean_run(work: Path, name: str, root: Path, frames: int, threads: int) -> d
             "false_positive_share_max_frame": float(pred.mean((1, 2)).max()), **timing(out)}
 
 
+def oracle_ate(scene: Path, root: Path, true: np.ndarray, gt: np.ndarray, threads: int) -> float:
+    """ATE of the composite tracked with its exact masks (true [n, H, W] bool, input size)."""
+    source = open_source(str(scene / "rgb"))
+    k = np.loadtxt(root / "K.txt")
+    calib = parse_intrinsics([repr(float(v)) for v in (k[0, 0], k[1, 1], k[0, 2], k[1, 2])])
+    cfg = PoseConfig(threads=threads)
+    pre = working_preprocessor(cfg, calib, source)
+    indices = [f.index for f in source]
+    moving = {f: pre(np.repeat(m[..., None].astype(np.uint8) * 255, 3, 2))[..., 0] > 127
+              for f, m in zip(indices, true)}
+    result, _ = estimate_poses(source, calib, cfg, progress=False, preprocessor=pre,
+                               masker=GroundTruthMasker(moving))
+    return ate(result.c2w, gt).rmse
+
+
 def composite_run(work: Path, name: str, root: Path, frames: int, fps: float, kind: str,
-                  seed: int, threads: int) -> dict:
+                  seed: int, threads: int, oracle: bool = False) -> dict:
     scene = work / f"{name}_{kind}_s{seed}_{frames}"
     if not (scene / "info.json").exists():
         with contextlib.redirect_stdout(io.StringIO()):  # wp-synth prints a summary line
@@ -157,10 +179,11 @@ def composite_run(work: Path, name: str, root: Path, frames: int, fps: float, ki
     s = mask_scores(pred, true)
     shown = true.any((1, 2))
     per_frame = (pred & true).sum((1, 2)) / np.maximum((pred | true).sum((1, 2)), 1)
+    extra = {"oracle_ate_m": oracle_ate(scene, root, true, gt, threads)} if oracle else {}
     return {"iou": float(per_frame[shown].mean()) if shown.any() else None,
             "pooled_iou": s.iou, "precision": s.precision, "recall": s.recall,
             "moving_share": float(true.mean()), "frames_with_objects": int(shown.sum()),
-            "ate_m": ate(est, gt).rmse, "wall_s": elapsed, **timing(out)}
+            "ate_m": ate(est, gt).rmse, "wall_s": elapsed, **timing(out), **extra}
 
 
 def summarise(runs: list[dict], clean: dict) -> dict:
@@ -171,7 +194,9 @@ def summarise(runs: list[dict], clean: dict) -> dict:
             "mean_recall": float(np.mean([r["recall"] for r in runs])),
             "mean_ate_ratio": float(np.mean(ratios)), "median_ate_ratio": float(np.median(ratios)),
             "worst_ate_ratio": float(np.max(ratios)),
-            "masks_share": float(np.mean([r["masks_share"] for r in runs]))}
+            "masks_share": float(np.mean([r["masks_share"] for r in runs])),
+            **({"mean_oracle_ate_ratio": float(np.mean([r["oracle_ate_m"] for r in runs])) / clean["ate_m"]}
+               if all("oracle_ate_m" in r for r in runs) else {})}
 
 
 def main() -> int:
@@ -192,6 +217,8 @@ def main() -> int:
     ap.add_argument("--full-clean", action="store_true",
                     help="also track the whole clean hololens video (373 frames) for the "
                          "false-positive share")
+    ap.add_argument("--oracle-masks", action="store_true",
+                    help="also track each composite with its exact masks (oracle_ate_m)")
     args = ap.parse_args()
     if args.frames < 2:
         ap.error(f"--frames must be at least 2, got {args.frames}")
@@ -206,7 +233,8 @@ def main() -> int:
             clean = clean_run(work, name, root, frames, args.threads)
             per_kind, every = {}, []
             for kind in args.kinds:
-                runs = [composite_run(work, name, root, frames, fps, kind, seed, args.threads)
+                runs = [composite_run(work, name, root, frames, fps, kind, seed, args.threads,
+                                      args.oracle_masks)
                         for seed in args.seeds]
                 per_kind[kind] = {**summarise(runs, clean), "runs": runs}
                 every += runs

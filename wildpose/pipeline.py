@@ -117,12 +117,14 @@ def _as_source(frames, timestamps) -> FrameSource:
 def estimate_poses(source: FrameSource, calib: Calibration | AutoIntrinsics, config: PoseConfig | None = None,
                    depth_prior: str | Path | DepthPrior | None = None, depth_scale: float | None = None,
                    progress: bool = True, operator: UpdateOperator | None = None,
-                   preprocessor: Preprocessor | None = None) -> tuple[TrackResult, Preprocessor]:
+                   preprocessor: Preprocessor | None = None,
+                   masker: MotionMasker | None = None) -> tuple[TrackResult, Preprocessor]:
     """Run the tracker over ``source``. It reads the frames twice: tracking, then the
     filler's pass, which streams them again so that memory does not grow with the video.
 
     ``operator`` replaces the configured frontend's update operator (its masker stays),
-    e.g. :class:`~wildpose.frontend.oracle.GroundTruthFlowOperator` for a diagnostic.
+    e.g. :class:`~wildpose.frontend.oracle.GroundTruthFlowOperator` for a diagnostic;
+    ``masker`` likewise its motion masker (:class:`~wildpose.frontend.oracle.GroundTruthMasker`).
     ``preprocessor``: the working-resolution preprocessor when the caller already built it
     (with a ``depth_prior`` built on it); None builds it and checks the source first.
 
@@ -139,8 +141,8 @@ def estimate_poses(source: FrameSource, calib: Calibration | AutoIntrinsics, con
         calib = _provisional(cfg, auto, source)
     pre = preprocessor or working_preprocessor(cfg, calib, source)
     depth_prior = _as_depth_prior(depth_prior, depth_scale, pre, source)
-    configured, masker = _frontend(cfg)
-    operator = operator or configured
+    configured, configured_masker = _frontend(cfg)
+    operator, masker = operator or configured, masker or configured_masker
     intrinsics, tracker_cfg, start = pre.intrinsics, cfg.tracker, None
     if auto is not None:
         t = time.perf_counter()

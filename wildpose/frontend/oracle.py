@@ -13,12 +13,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..contracts import EdgeUpdate, Features, UpdateOperator
+from ..contracts import EdgeUpdate, Features, MotionMasker, RigidGeometry, UpdateOperator
 from ..geometry.lie import se3_from_matrix, se3_inv
 from ..geometry.projective import projective_transform
 from .features import intrinsics_eighth, prior_disparity
 
-__all__ = ["GroundTruthFlowOperator"]
+__all__ = ["GroundTruthFlowOperator", "GroundTruthMasker"]
 
 
 class GroundTruthFlowOperator(UpdateOperator):
@@ -100,3 +100,46 @@ class GroundTruthFlowOperator(UpdateOperator):
         upd = EdgeUpdate(target=target.to(dev, dt), weight=weight.to(dev, dt),
                          damping=torch.full(coords.shape[:3], self.damping, device=dev, dtype=dt))
         return upd, state
+
+
+class GroundTruthMasker(MotionMasker):
+    """Motion masks that know the answer: a cell is static for the edge (i, j) unless any of
+    its pixels moves in frame i, or its rigid position in frame j lands on a moving cell
+    there (where the object hides it).
+
+    With it the tracker's error under moving objects is everything but the masks': the
+    keyframe placement, warm-up and BA. A diagnostic (``scripts/bench_masks.py
+    --oracle-masks``), not a masker for users.
+
+    Args:
+        moving: {input frame index: [H, W] bool} the true moving pixels at the working
+            resolution (H, W multiples of 8).
+    """
+
+    def __init__(self, moving: dict[int, np.ndarray]):
+        if not moving:
+            raise ValueError("GroundTruthMasker needs the moving pixels of at least one frame")
+        cells = {}
+        for f, m in moving.items():
+            m = torch.as_tensor(np.asarray(m, dtype=bool))
+            H, W = m.shape
+            if H % 8 or W % 8:
+                raise ValueError(f"frame {f}: mask size {(H, W)} is not a multiple of 8")
+            cells[int(f)] = m.reshape(H // 8, 8, W // 8, 8).any(3).any(1).float()
+        self.cells = cells
+
+    def _moving(self, frames: Features) -> Tensor:
+        try:
+            return torch.stack([self.cells[int(f)] for f in frames["frame_index"].tolist()])
+        except KeyError as err:
+            raise KeyError(f"no true mask for input frame {err.args[0]}") from None
+
+    def mask(self, frames_i: Features, frames_j: Features, state: Features, update: EdgeUpdate,
+             coords: Tensor, valid: Tensor, geometry: RigidGeometry | None = None) -> Tensor:
+        mi, mj = self._moving(frames_i), self._moving(frames_j)
+        h, w = mi.shape[1:]
+        u = coords[..., 0].round().long().clamp(0, w - 1)
+        v = coords[..., 1].round().long().clamp(0, h - 1)
+        e = torch.arange(len(mj))[:, None, None]
+        lands = mj[e, v, u]
+        return ((1 - mi) * (1 - lands)).to(coords.dtype)
