@@ -23,9 +23,11 @@ without them (tracked once per sequence), and the share of the run spent on the 
 The clean run also gives the false-positive share: the fraction of pixels of a static video
 marked moving. Every number comes from the files wp-pose wrote.
 
-``--oracle-masks`` also tracks every composite with the exact masks in place of the
-masker's (:class:`~wildpose.frontend.oracle.GroundTruthMasker`, through ``estimate_poses``):
-``oracle_ate_m`` is then the error of everything but the masks, the tracker's own share.
+``--oracle-masks`` also tracks every composite with masks that know the objects: the
+masker's own masks times the exact composite masks
+(:class:`~wildpose.frontend.oracle.GroundTruthMasker`, through ``estimate_poses``).
+``oracle_ate_m`` is then the error of everything but the masks' failure to find the
+objects: the tracker's own share.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from eval.metrics.masks import mask_scores
 from eval.metrics.trajectory import ate
 from wildpose.cli.pose import main as wp_pose
 from wildpose.cli.synth import main as wp_synth
+from wildpose.frontend.classical import ResidualMotionMasker
 from wildpose.frontend.oracle import GroundTruthMasker
 from wildpose.io import open_source, parse_intrinsics, read_image, read_tum
 from wildpose.pipeline import PoseConfig, estimate_poses, working_preprocessor
@@ -152,8 +155,8 @@ def oracle_ate(scene: Path, root: Path, true: np.ndarray, gt: np.ndarray, thread
     indices = [f.index for f in source]
     moving = {f: pre(np.repeat(m[..., None].astype(np.uint8) * 255, 3, 2))[..., 0] > 127
               for f, m in zip(indices, true)}
-    result, _ = estimate_poses(source, calib, cfg, progress=False, preprocessor=pre,
-                               masker=GroundTruthMasker(moving))
+    masker = GroundTruthMasker(moving, ResidualMotionMasker(cfg.mask))
+    result, _ = estimate_poses(source, calib, cfg, progress=False, preprocessor=pre, masker=masker)
     return ate(result.c2w, gt).rmse
 
 

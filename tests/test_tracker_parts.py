@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
 from wildpose.synth import SceneConfig, generate
+from wildpose.tracker.keyframes import KeyframeStore
 from wildpose.tracker.two_view import KeyframeLocator
 
 
@@ -28,6 +29,39 @@ def test_keyframe_locator_recovers_large_motions(motion):
         assert angle > 2.5 and err < 0.05 * angle + 0.1, (k, angle, err)
         # Metric translation from the disparity (pure rotation: close to zero).
         assert np.linalg.norm(t - G[:3, 3]) < 0.05 * max(np.linalg.norm(G[:3, 3]), 0.2)
+
+
+@pytest.mark.parametrize("seed,k", [(1, 6), (4, 11)])
+def test_keyframe_locator_given_the_masks_ignores_a_large_object(seed, k):
+    # An object walking ahead of the camera covers 40 % of the view: its corners pull the
+    # placement off; given the static cells, it comes from the background alone.
+    seq = generate(SceneConfig(height=240, width=320, frames=12, motion="handheld", dynamic=0,
+                               following=1, coverage=0.4, speed_px=12, seed=seed))
+    loc = KeyframeLocator(seq.intrinsics)
+    first, view = loc.describe(seq.rgb[0]), loc.describe(seq.rgb[k])
+    static = 1 - F.max_pool2d(torch.from_numpy(seq.dynamic_mask[0]).float()[None, None], 8)[0, 0].numpy()
+    G = np.linalg.inv(seq.c2w[k]) @ seq.c2w[0]
+    errors = []
+    for cells in (None, static):
+        R, t = loc.locate(first, _gt_disparity(seq, 0), view, cells)
+        rot = np.degrees(np.linalg.norm(Rotation.from_matrix(R.T @ G[:3, :3]).as_rotvec()))
+        errors.append((rot, np.linalg.norm(t - G[:3, 3]) / max(np.linalg.norm(G[:3, 3]), 0.2)))
+    (rot_all, t_all), (rot_static, t_static) = errors
+    assert rot_all > 0.4 and t_all > 0.15, errors  # the object's corners do pull
+    assert rot_static < 0.5 and t_static < 0.1, errors
+
+
+def test_record_masks_keeps_the_mean_mask_of_each_source_keyframe():
+    store = KeyframeStore(2, 3, torch.tensor([1.0, 1.0, 1.0, 1.0]))
+    for f in range(3):
+        store.append(f, float(f), {})
+    masks = torch.stack([torch.zeros(2, 3), torch.ones(2, 3), torch.full((2, 3), 0.5)])
+    store.record_masks(torch.tensor([0, 0, 2]), masks)
+    assert torch.allclose(store.static[0], torch.full((2, 3), 0.5))
+    assert torch.equal(store.static[1], torch.ones(2, 3))  # no edge: unchanged
+    assert torch.allclose(store.static[2], torch.full((2, 3), 0.5))
+    store.remove(0)
+    assert torch.allclose(store.static[1], torch.full((2, 3), 0.5))
 
 
 def test_keyframe_locator_refuses_unrelated_views():

@@ -103,20 +103,22 @@ class GroundTruthFlowOperator(UpdateOperator):
 
 
 class GroundTruthMasker(MotionMasker):
-    """Motion masks that know the answer: a cell is static for the edge (i, j) unless any of
-    its pixels moves in frame i, or its rigid position in frame j lands on a moving cell
-    there (where the object hides it).
+    """Motion masks that know where the moving objects are: a cell is static for the edge
+    (i, j) unless any of its pixels moves in frame i, or its rigid position in frame j lands
+    on a moving cell there (where the object hides it); times the ``base`` masker's mask,
+    which also drops what the flow cannot follow in the static scene.
 
-    With it the tracker's error under moving objects is everything but the masks': the
-    keyframe placement, warm-up and BA. A diagnostic (``scripts/bench_masks.py
-    --oracle-masks``), not a masker for users.
+    With it the tracker's error under moving objects is everything but the masks' failure
+    to find the objects: the keyframe placement, warm-up and BA. A diagnostic
+    (``scripts/bench_masks.py --oracle-masks``), not a masker for users.
 
     Args:
         moving: {input frame index: [H, W] bool} the true moving pixels at the working
             resolution (H, W multiples of 8).
+        base: the masker whose masks are multiplied in (None: the objects alone).
     """
 
-    def __init__(self, moving: dict[int, np.ndarray]):
+    def __init__(self, moving: dict[int, np.ndarray], base: MotionMasker | None = None):
         if not moving:
             raise ValueError("GroundTruthMasker needs the moving pixels of at least one frame")
         cells = {}
@@ -126,13 +128,20 @@ class GroundTruthMasker(MotionMasker):
             if H % 8 or W % 8:
                 raise ValueError(f"frame {f}: mask size {(H, W)} is not a multiple of 8")
             cells[int(f)] = m.reshape(H // 8, 8, W // 8, 8).any(3).any(1).float()
-        self.cells = cells
+        self.cells, self.base = cells, base
+        self.uses_geometry = base is not None and base.uses_geometry
 
     def _moving(self, frames: Features) -> Tensor:
         try:
             return torch.stack([self.cells[int(f)] for f in frames["frame_index"].tolist()])
         except KeyError as err:
             raise KeyError(f"no true mask for input frame {err.args[0]}") from None
+
+    def encode(self, image: Tensor) -> Features:
+        return {} if self.base is None else self.base.encode(image)
+
+    def init_edges(self, frames_i: Features, frames_j: Features) -> Features:
+        return {} if self.base is None else self.base.init_edges(frames_i, frames_j)
 
     def mask(self, frames_i: Features, frames_j: Features, state: Features, update: EdgeUpdate,
              coords: Tensor, valid: Tensor, geometry: RigidGeometry | None = None) -> Tensor:
@@ -141,5 +150,10 @@ class GroundTruthMasker(MotionMasker):
         u = coords[..., 0].round().long().clamp(0, w - 1)
         v = coords[..., 1].round().long().clamp(0, h - 1)
         e = torch.arange(len(mj))[:, None, None]
-        lands = mj[e, v, u]
-        return ((1 - mi) * (1 - lands)).to(coords.dtype)
+        truth = ((1 - mi) * (1 - mj[e, v, u])).to(coords.dtype)
+        if self.base is None:
+            return truth
+        return truth * self.base.mask(frames_i, frames_j, state, update, coords, valid, geometry)
+
+    def ba_weight(self, masks: Tensor) -> Tensor:
+        return masks if self.base is None else self.base.ba_weight(masks)

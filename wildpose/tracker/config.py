@@ -169,6 +169,11 @@ class TrackerConfig:
     two_view: TwoViewConfig | None = field(default_factory=TwoViewConfig)
     """Place each new keyframe by corners tracked from the newest one (None: constant
     velocity only)."""
+    masked_corners: bool = False
+    """Place each new keyframe only from corners on cells the motion masks call static in
+    the newest keyframe (:attr:`TwoViewConfig.static_min`), so that corners on a moving
+    object cannot carry the placement. Off: it needs masks that find the objects (see
+    docs/decisions.md)."""
     overlap_warn_min: int = 10
     """Warn that consecutive frames barely overlap when at least this many new keyframes,
     and more than half of them, could not be placed from corners."""

@@ -32,7 +32,9 @@ class KeyframeStore:
     """Keyframes in temporal order (position 0 = oldest).
 
     poses [n, 7] world-to-camera SE3, disps [n, h, w], prior [n, h, w] (prior disparity,
-    0 = none), frame_index [n] (index in the input), timestamp [n]; features: name -> list
+    0 = none), static [n, h, w] (the motion masks' latest word on each keyframe's cells,
+    1 = static, see :meth:`record_masks`), frame_index [n] (index in the input),
+    timestamp [n]; features: name -> list
     of per-frame tensors (the frontend's ``encode`` outputs plus ``"frame_index"`` and
     ``"thumb"``, see :func:`~wildpose.frontend.features.encode_frame`).
     """
@@ -44,6 +46,7 @@ class KeyframeStore:
         self.poses = torch.zeros(0, 7, dtype=dtype, device=device)
         self.disps = torch.zeros(0, h, w, dtype=dtype, device=device)
         self.prior = torch.zeros(0, h, w, dtype=dtype, device=device)
+        self.static = torch.zeros(0, h, w, dtype=dtype, device=device)
         self.frame_index: list[int] = []
         self.timestamp: list[float] = []
         self.features: dict[str, list[Tensor]] = {}
@@ -61,6 +64,7 @@ class KeyframeStore:
         self.poses = torch.cat([self.poses, pose[None].to(self.dtype)])
         self.disps = torch.cat([self.disps, disp[None].to(self.dtype)])
         self.prior = torch.cat([self.prior, prior[None].to(self.dtype)])
+        self.static = torch.cat([self.static, torch.ones_like(disp)[None].to(self.dtype)])
         self.frame_index.append(frame_index)
         self.timestamp.append(timestamp)
         for k, v in features.items():
@@ -71,9 +75,23 @@ class KeyframeStore:
         """Delete the keyframe at position k; later positions shift down by one."""
         keep = torch.arange(len(self), device=self.device) != k
         self.poses, self.disps, self.prior = self.poses[keep], self.disps[keep], self.prior[keep]
+        self.static = self.static[keep]
         del self.frame_index[k], self.timestamp[k]
         for v in self.features.values():
             del v[k]
+
+    def record_masks(self, ii: Tensor, masks: Tensor | None) -> None:
+        """Keep, for each source keyframe of the edges ii [E], the mean of its edges' motion
+        masks [E, h, w] (1 = static): where the tracker's sparse placement must not trust
+        the keyframe's pixels. Nothing when ``masks`` is None (no rounds ran)."""
+        if masks is None:
+            return
+        src = ii.to(self.device)
+        total = torch.zeros_like(self.static).index_add(0, src, masks.to(self.dtype))
+        count = torch.zeros(len(self), dtype=self.dtype, device=self.device).index_add(
+            0, src, torch.ones(len(src), dtype=self.dtype, device=self.device))
+        seen = count > 0
+        self.static[seen] = total[seen] / count[seen, None, None]
 
     def edge_features(self, idx: Tensor) -> EdgeFeatures:
         return EdgeFeatures(self, idx)

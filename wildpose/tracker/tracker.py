@@ -167,7 +167,8 @@ class Tracker:
         keyframe when they determine it, else by constant velocity."""
         store = self.store
         if self.warmup.done and view is not None and self._newest_view is not None:
-            rel = self.locator.locate(self._newest_view, store.disps[-1].numpy(), view)
+            rel = self.locator.locate(self._newest_view, store.disps[-1].numpy(), view,
+                                      store.static[-1].numpy() if self.cfg.masked_corners else None)
             self.stats.add("placed_by_corners" if rel is not None else "placed_by_motion_model")
             if rel is not None:
                 return placed(rel, store.poses[-1])

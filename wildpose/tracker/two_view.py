@@ -19,7 +19,7 @@ import numpy as np
 
 from ..frontend.features import grey_u8
 
-__all__ = ["TwoViewConfig", "TwoView", "Keypoints", "CornerChain", "KeyframeLocator",
+__all__ = ["TwoViewConfig", "TwoView", "Keypoints", "CornerChain", "KeyframeLocator", "sample_cells",
            "WarmupGeometry"]
 
 
@@ -44,6 +44,9 @@ class TwoViewConfig:
     """Fewer inliers than this: no estimate (the tracker falls back to constant velocity)."""
     min_inlier_ratio: float = 0.3
     """Fewer than this fraction of the tracked corners agreeing: no estimate."""
+    static_min: float = 0.5
+    """Corners on cells whose static probability is below this are left out of a
+    placement that is given the masks (:meth:`KeyframeLocator.locate`)."""
     hypotheses: int = 8
     """Warm-up geometries tried (all corners, then random halves): the one placing the most
     corners in every view wins."""
@@ -111,6 +114,18 @@ class CornerChain:
         return int(self.alive[-1].sum())
 
 
+def sample_cells(cells: np.ndarray, points: np.ndarray, nearest: bool = False) -> np.ndarray:
+    """Values [n] of a 1/8-resolution map ``cells`` [h, w] at working-resolution pixels
+    ``points`` [n, 2] (x, y): bilinear (cell centres at integer 1/8-res coordinates), or the
+    nearest cell; the border cells continue outward."""
+    q = ((points + 0.5) / 8 - 0.5).astype(np.float32).reshape(1, -1, 2)
+    if len(points) == 0:
+        return np.zeros(0, np.float32)
+    return cv2.remap(cells.astype(np.float32), q[..., 0], q[..., 1],
+                     cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).ravel()
+
+
 class KeyframeLocator:
     """Pose of a new frame relative to a keyframe of known disparity, from tracked corners.
 
@@ -144,9 +159,12 @@ class KeyframeLocator:
         p1, ok = self._follow(a.gray, b.gray, a.corners)
         return a.corners.reshape(-1, 2)[ok], p1[ok]
 
-    def locate(self, a: TwoView, disp_a: np.ndarray, b: TwoView) -> tuple[np.ndarray, np.ndarray] | None:
+    def locate(self, a: TwoView, disp_a: np.ndarray, b: TwoView,
+               static_a: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
         """Motion (R [3, 3], t [3]) from frame a's camera to frame b's, ``x_b = R x_a + t``,
         in the units of ``disp_a`` ([h, w] disparity of frame a at 1/8 resolution).
+        ``static_a`` ([h, w] static probability of frame a's cells, optional): only the
+        corners on cells of at least ``static_min`` take part.
 
         None when the tracks do not determine it (too few, or too few agreeing: a textureless,
         blurred or mostly moving view).
@@ -155,6 +173,9 @@ class KeyframeLocator:
         if len(a.corners) < cfg.min_inliers:
             return None
         pa, pb = self._track(a, b)
+        if static_a is not None:
+            keep = sample_cells(static_a, pa, nearest=True) >= cfg.static_min
+            pa, pb = pa[keep], pb[keep]
         return self._lift_and_pnp(pa, disp_a, pb, cfg.min_inliers)
 
     def relocate(self, a: Keypoints, disp_a: np.ndarray, b: Keypoints) -> tuple[np.ndarray, np.ndarray] | None:
@@ -175,12 +196,7 @@ class KeyframeLocator:
         """Pose of b from pixels pa [n, 2] of a (lifted with ``disp_a``) seen at pb [n, 2]."""
         if len(pa) < min_inliers:
             return None
-        # Bilinear disparity at the points (1/8-res pixel centres at integer coordinates).
-        h, w = disp_a.shape
-        q = (pa + 0.5) / 8 - 0.5
-        d = cv2.remap(disp_a.astype(np.float32), q[:, 0].reshape(1, -1).astype(np.float32),
-                      q[:, 1].reshape(1, -1).astype(np.float32), cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE).ravel()
+        d = sample_cells(disp_a, pa)
         ok = d > 1e-6
         if ok.sum() < min_inliers:
             return None

@@ -70,7 +70,7 @@ class Warmup:
                                 cfg.window.radius, cfg.warmup.nms, cfg.window.edge_thresh, cfg.beta,
                                 cfg.window.max_edges, fac.existing())
         fac.add_edges(extra)
-        fac.rounds(cfg.warmup.iters, t0=1, ba=cfg.window.ba)
+        fac.store.record_masks(fac.graph.ii, fac.rounds(cfg.warmup.iters, t0=1, ba=cfg.window.ba))
         self.done = True
 
     def choose_frontend_settings(self):

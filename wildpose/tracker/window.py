@@ -38,7 +38,7 @@ class FrontendWindow:
         # would hold no fixed pose and its pose, scale included, would drift freely.
         oldest = int(torch.minimum(fac.graph.ii, fac.graph.jj).min())
         t0 = min(t, max(1, t - cfg.size, oldest + cfg.fixed_poses))
-        fac.rounds(cfg.iters, t0=t0, ba=cfg.ba)
+        store.record_masks(fac.graph.ii, fac.rounds(cfg.iters, t0=t0, ba=cfg.ba))
         if t >= 3:
             # With the new keyframe in place, the previous one may go if it adds nothing to
             # the one before it (the first two keyframes always stay).
