@@ -6,6 +6,7 @@ import torch
 
 from wildpose.contracts import EdgeUpdate, RigidGeometry
 from wildpose.frontend.classical import MaskConfig, ResidualMotionMasker, cell_texture, refit_disparity
+from wildpose.frontend.oracle import GroundTruthMasker
 from wildpose.geometry.projective import pixel_grid, projective_transform
 from wildpose.synth import SceneConfig, generate
 from wildpose.synth.motion import CrossingMotion, StopStartMotion
@@ -133,3 +134,27 @@ def test_crossing_and_following_objects_are_seen_and_marked_moving():
     assert (seen(crosser) > 0).mean() > 0.3
     assert seq.dynamic_mask[seq.object_ids == follower].all()
     assert seq.info["crossing"] == 1 and seq.info["following"] == 1
+
+
+def test_ground_truth_masker_drops_moving_cells_and_what_they_hide():
+    # Frame 5: a block of moving pixels; frame 6: another one. Edge 5 -> 6 with identity
+    # coordinates: a cell is static only if it is static in frame 5 and lands on a static
+    # cell of frame 6; the base masker's mask multiplies in.
+    h, w = 4, 6
+    m5 = np.zeros((8 * h, 8 * w), bool)
+    m5[3:5, 10:12] = True  # touches cell (0, 1) only
+    m6 = np.zeros_like(m5)
+    m6[24:32, 40:48] = True  # cell (3, 5)
+    base = ResidualMotionMasker()
+    masker = GroundTruthMasker({5: m5, 6: m6}, base)
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                            indexing="ij")
+    coords = torch.stack([xx, yy], -1)[None]
+    fi, fj = {"frame_index": torch.tensor([5])}, {"frame_index": torch.tensor([6])}
+    upd = EdgeUpdate(target=coords.clone(), weight=torch.ones(1, h, w, 2), damping=torch.ones(1, h, w))
+    mask = masker.mask(fi, fj, {}, upd, coords, torch.ones(1, h, w, dtype=torch.bool))
+    expected = torch.ones(1, h, w)
+    expected[0, 0, 1] = expected[0, 3, 5] = 0
+    own = base.mask(fi, fj, {}, upd, coords, torch.ones(1, h, w, dtype=torch.bool))
+    assert torch.allclose(mask, expected * own)
+    assert int((mask < 0.5).sum()) == 2
