@@ -27,7 +27,8 @@ marked moving. Every number comes from the files wp-pose wrote.
 masker's own masks times the exact composite masks
 (:class:`~wildpose.frontend.oracle.GroundTruthMasker`, through ``estimate_poses``).
 ``oracle_ate_m`` is then the error of everything but the masks' failure to find the
-objects: the tracker's own share.
+objects: the tracker's own share; ``oracle_masked_corners_ate_m`` the same with new
+keyframes placed from corners on static cells only (``TrackerConfig.masked_corners``).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ import resource
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -145,8 +147,9 @@ def clean_run(work: Path, name: str, root: Path, frames: int, threads: int) -> d
             "false_positive_share_max_frame": float(pred.mean((1, 2)).max()), **timing(out)}
 
 
-def oracle_ate(scene: Path, root: Path, true: np.ndarray, gt: np.ndarray, threads: int) -> float:
-    """ATE of the composite tracked with its exact masks (true [n, H, W] bool, input size)."""
+def oracle_ates(scene: Path, root: Path, true: np.ndarray, gt: np.ndarray, threads: int) -> dict:
+    """ATE of the composite tracked with masks that know its objects (true [n, H, W] bool,
+    input size), with the default tracker and with ``TrackerConfig.masked_corners``."""
     source = open_source(str(scene / "rgb"))
     k = np.loadtxt(root / "K.txt")
     calib = parse_intrinsics([repr(float(v)) for v in (k[0, 0], k[1, 1], k[0, 2], k[1, 2])])
@@ -155,9 +158,13 @@ def oracle_ate(scene: Path, root: Path, true: np.ndarray, gt: np.ndarray, thread
     indices = [f.index for f in source]
     moving = {f: pre(np.repeat(m[..., None].astype(np.uint8) * 255, 3, 2))[..., 0] > 127
               for f, m in zip(indices, true)}
-    masker = GroundTruthMasker(moving, ResidualMotionMasker(cfg.mask))
-    result, _ = estimate_poses(source, calib, cfg, progress=False, preprocessor=pre, masker=masker)
-    return ate(result.c2w, gt).rmse
+    out = {}
+    for key, masked in (("oracle_ate_m", False), ("oracle_masked_corners_ate_m", True)):
+        run_cfg = replace(cfg, tracker=replace(cfg.tracker, masked_corners=masked))
+        masker = GroundTruthMasker(moving, ResidualMotionMasker(cfg.mask))
+        result, _ = estimate_poses(source, calib, run_cfg, progress=False, preprocessor=pre, masker=masker)
+        out[key] = ate(result.c2w, gt).rmse
+    return out
 
 
 def composite_run(work: Path, name: str, root: Path, frames: int, fps: float, kind: str,
@@ -182,7 +189,7 @@ def composite_run(work: Path, name: str, root: Path, frames: int, fps: float, ki
     s = mask_scores(pred, true)
     shown = true.any((1, 2))
     per_frame = (pred & true).sum((1, 2)) / np.maximum((pred | true).sum((1, 2)), 1)
-    extra = {"oracle_ate_m": oracle_ate(scene, root, true, gt, threads)} if oracle else {}
+    extra = oracle_ates(scene, root, true, gt, threads) if oracle else {}
     return {"iou": float(per_frame[shown].mean()) if shown.any() else None,
             "pooled_iou": s.iou, "precision": s.precision, "recall": s.recall,
             "moving_share": float(true.mean()), "frames_with_objects": int(shown.sum()),
@@ -198,8 +205,8 @@ def summarise(runs: list[dict], clean: dict) -> dict:
             "mean_ate_ratio": float(np.mean(ratios)), "median_ate_ratio": float(np.median(ratios)),
             "worst_ate_ratio": float(np.max(ratios)),
             "masks_share": float(np.mean([r["masks_share"] for r in runs])),
-            **({"mean_oracle_ate_ratio": float(np.mean([r["oracle_ate_m"] for r in runs])) / clean["ate_m"]}
-               if all("oracle_ate_m" in r for r in runs) else {})}
+            **{f"mean_{key[:-2]}_ratio": float(np.mean([r[key] / clean["ate_m"] for r in runs]))
+               for key in ("oracle_ate_m", "oracle_masked_corners_ate_m") if all(key in r for r in runs)}}
 
 
 def main() -> int:
@@ -221,7 +228,8 @@ def main() -> int:
                     help="also track the whole clean hololens video (373 frames) for the "
                          "false-positive share")
     ap.add_argument("--oracle-masks", action="store_true",
-                    help="also track each composite with its exact masks (oracle_ate_m)")
+                    help="also track each composite with masks that know its objects, without and with "
+                         "TrackerConfig.masked_corners (oracle_ate_m, oracle_masked_corners_ate_m)")
     args = ap.parse_args()
     if args.frames < 2:
         ap.error(f"--frames must be at least 2, got {args.frames}")
