@@ -59,12 +59,6 @@ class DISConfig:
     """On an anchored edge (:meth:`DISFlowOperator.anchor`), a recomputed flow replaces the
     current one only if its mean confidence reaches this fraction of the current one's
     (other edges always take the recomputed flow: they must follow the geometry)."""
-    refresh_coarsest_scale: int | None = 1
-    """Coarsest pyramid scale (1/2^s of DIS's input) that DIS searches when it recomputes
-    the flows of a pair whose two edges both have one already: their start is the previous
-    flow moved by the change of the induced flow, a few pixels from the answer, so the
-    coarser scales, which find large displacements, add little (None: the preset's full
-    pyramid, as for a pair's first flows)."""
     damping: float = 1e-3
     """Constant disparity damping eta."""
     workers: int = 2
@@ -128,26 +122,17 @@ class DISFlowOperator(UpdateOperator):
             value = getattr(self.cfg, name)
             if value not in (1, 2, 4) and not (name == "forward_downsample" and value is None):
                 raise ValueError(f"DISConfig.{name} must be 1, 2 or 4, got {value}")
-        if self.cfg.refresh_coarsest_scale is not None and self.cfg.refresh_coarsest_scale < 1:
-            raise ValueError("DISConfig.refresh_coarsest_scale must be at least 1 or None, got "
-                             f"{self.cfg.refresh_coarsest_scale}")
         if self.cfg.workers < 1:
             raise ValueError(f"DISConfig.workers must be at least 1, got {self.cfg.workers}")
         self._local = threading.local()
         self._executor = ThreadPoolExecutor(self.cfg.workers) if self.cfg.workers > 1 else None
         self._pool = 8 // self.cfg.downsample  # flow pixels per 1/8-res cell
 
-    def _dis(self, refresh: bool = False):
-        """This thread's DIS instance (they keep per-call state, so threads cannot share one);
-        with ``refresh``, the one limited to ``refresh_coarsest_scale``."""
-        refresh = refresh and self.cfg.refresh_coarsest_scale is not None
-        name = "dis_refresh" if refresh else "dis"
-        if not hasattr(self._local, name):
-            dis = create_dis(self.cfg.preset)
-            if refresh:
-                dis.setCoarsestScale(self.cfg.refresh_coarsest_scale)
-            setattr(self._local, name, dis)
-        return getattr(self._local, name)
+    def _dis(self):
+        """This thread's DIS instance (they keep per-call state, so threads cannot share one)."""
+        if not hasattr(self._local, "dis"):
+            self._local.dis = create_dis(self.cfg.preset)
+        return self._local.dis
 
     def for_forward_motion(self) -> bool:
         """DIS at ``forward_downsample`` from now on; True when that changed it."""
@@ -234,16 +219,13 @@ class DISFlowOperator(UpdateOperator):
 
         gray_i, gray_j = frames_i["gray"], frames_j["gray"]  # stacked once, before the threads
 
-        computed = state["computed"].tolist()  # before the threads: store() sets it
-
         def flows(pair):
             e, rev = pair
             src, dst = gray_i[e].numpy(), gray_j[e].numpy()
             init = dis_init(e)
             seen = match_exposure(src, dst, init) if self.cfg.match_exposure else dst
-            dis = self._dis(refresh=computed[e] and (rev is None or computed[rev]))
-            fwd = dis_flow(dis, src, seen, init)
-            bwd = dis_flow(dis, seen, src, dis_init(rev) if rev is not None else -fwd)
+            fwd = dis_flow(self._dis(), src, seen, init)
+            bwd = dis_flow(self._dis(), seen, src, dis_init(rev) if rev is not None else -fwd)
             conf_rev = self._confidence(dst, src, bwd, fwd) if rev is not None else None
             return fwd, self._confidence(src, dst, fwd, bwd), bwd, conf_rev
 
