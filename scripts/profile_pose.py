@@ -60,6 +60,13 @@ class WorkCounter:
         with self.lock:
             self.counts[(component or self.component, quantity)] += value
 
+    def by_part(self) -> dict[str, dict[str, float]]:
+        """{component: {quantity: value}}; the timers' CPU seconds under "timer_cpu_s"."""
+        out: dict[str, dict[str, float]] = defaultdict(dict)
+        for (part, quantity), value in sorted(self.counts.items()):
+            out[part][quantity] = round(value, 3)
+        return out
+
     def scoped(self, name, fn):
         """``fn`` running with ``name(args, kwargs)`` (or ``name``) as the current component."""
         def wrapped(*args, **kwargs):
@@ -72,26 +79,26 @@ class WorkCounter:
         return wrapped
 
 
-def instrument(counter: WorkCounter) -> None:
-    """Wrap the tracker's components, the DIS call, the operator update and the BAs."""
-    FrontendWindow.step = counter.scoped("window", FrontendWindow.step)
-    Warmup.run = counter.scoped("warmup", Warmup.run)
-    LoopCloser.close = counter.scoped("loops", LoopCloser.close)
-    Backend.run = counter.scoped(lambda a, k: "global_periodic" if k.get("use_prior") else "global_final",
-                                 Backend.run)
-    tracker_module.fill_trajectory = counter.scoped("filler", tracker_module.fill_trajectory)
-    rounds = Factors.rounds
+def instrument(counter: WorkCounter, patch=setattr) -> None:
+    """Wrap the tracker's components, the DIS call, the operator update and the BAs, each
+    replaced by ``patch(owner, name, wrapper)`` (a test passes one that undoes it)."""
+    patch(FrontendWindow, "step", counter.scoped("window", FrontendWindow.step))
+    patch(Warmup, "run", counter.scoped("warmup", Warmup.run))
+    patch(LoopCloser, "close", counter.scoped("loops", LoopCloser.close))
+    patch(Backend, "run", counter.scoped(lambda a, k: "global_periodic" if k.get("use_prior") else "global_final",
+                                         Backend.run))
+    patch(tracker_module, "fill_trajectory", counter.scoped("filler", tracker_module.fill_trajectory))
 
     def located(args, kwargs):
         return "locate" if kwargs.get("motion_only") and counter.component == "window" else counter.component
-    Factors.rounds = counter.scoped(located, rounds)
+    patch(Factors, "rounds", counter.scoped(located, Factors.rounds))
     iterate = Factors.iterate
 
     def counted_iterate(self, ii, *args, **kwargs):
         counter.add("rounds", 1)
         counter.add("round_edges", ii.numel())
         return iterate(self, ii, *args, **kwargs)
-    Factors.iterate = counted_iterate
+    patch(Factors, "iterate", counted_iterate)
 
     dis_flow = classical.dis_flow
 
@@ -101,7 +108,7 @@ def instrument(counter: WorkCounter) -> None:
         counter.add("dis_calls", 1, component)
         counter.add("dis_cpu_s", time.thread_time() - t, component)
         return flow
-    classical.dis_flow = timed_dis
+    patch(classical, "dis_flow", timed_dis)
     update = classical.DISFlowOperator.update
 
     def counted_update(self, frames_i, frames_j, state, coords, valid):
@@ -110,12 +117,12 @@ def instrument(counter: WorkCounter) -> None:
         counter.add("edges_new", int((new["computed"] & ~state["computed"]).sum()))
         counter.add("edges_refreshed", int((moved & state["computed"]).sum()))
         return upd, new
-    classical.DISFlowOperator.update = counted_update
+    patch(classical.DISFlowOperator, "update", counted_update)
 
     for module in (factors_module, filler_module):
         for name in ("bundle_adjust", "bundle_adjust_intrinsics"):
             if hasattr(module, name):
-                setattr(module, name, timed_ba(counter, getattr(module, name)))
+                patch(module, name, timed_ba(counter, getattr(module, name)))
 
     class Span:
         def __init__(self, totals, name):
@@ -127,7 +134,7 @@ def instrument(counter: WorkCounter) -> None:
         def __exit__(self, *exc):
             self.totals[self.name] = self.totals.get(self.name, 0.0) + time.perf_counter() - self.t
             counter.add(self.name, time.process_time() - self.cpu, "timer_cpu_s")
-    Timers.__call__ = lambda self, name: Span(self.totals, name)
+    patch(Timers, "__call__", lambda self, name: Span(self.totals, name))
 
 
 def timed_ba(counter: WorkCounter, ba):
@@ -170,9 +177,7 @@ def main() -> int:
     t, cpu = time.perf_counter(), time.process_time()
     if wp_pose(sequence_args(args.data, args.kitti, args.draw) + args.extra + ["--out", str(args.out), "--quiet"]):
         raise RuntimeError("wp-pose failed")
-    by_part: dict[str, dict[str, float]] = defaultdict(dict)
-    for (part, quantity), value in sorted(counter.counts.items()):
-        by_part[part][quantity] = round(value, 3)
+    by_part = counter.by_part()
     res = {"components": {c: by_part.pop(c, {}) for c in COMPONENTS}, "timer_cpu_s": by_part.pop("timer_cpu_s", {}),
            "other": by_part.pop("other", {}), "wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - cpu,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
