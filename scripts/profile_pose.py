@@ -12,7 +12,7 @@ are deterministic for a given draw (``bench_pose.jittered``); the CPU seconds gr
 machine's load, but far less than its wall times.
 
     python scripts/profile_pose.py --json [--data ../shared/data] [--draw 0] [--kitti]
-                                   [-- extra wp-pose options]
+                                   [--out /tmp/profile_pose] [-- extra wp-pose options]
 """
 
 from __future__ import annotations
@@ -165,11 +165,11 @@ def sequence_args(data: Path, kitti: bool, draw: int) -> list[str]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--json", action="store_true")
-    ap.add_argument("--data", type=Path, default=SHARED)
+    ap.add_argument("--json", action="store_true", help="print the result as indented JSON")
+    ap.add_argument("--data", type=Path, default=SHARED, help="folder holding hololens-000 and kitti-06-first51")
     ap.add_argument("--draw", type=int, default=0, help="bench_pose.jittered draw of the intrinsics")
     ap.add_argument("--kitti", action="store_true", help="KITTI 06 frames 0:51 instead of hololens-000")
-    ap.add_argument("--out", type=Path, default=Path("/tmp/profile_pose"))
+    ap.add_argument("--out", type=Path, default=Path("/tmp/profile_pose"), help="wp-pose's output folder")
     ap.add_argument("extra", nargs="*", help="more wp-pose options (after --)")
     args = ap.parse_args()
     counter = WorkCounter()
