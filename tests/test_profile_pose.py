@@ -22,8 +22,10 @@ def test_every_round_ba_and_dis_call_is_counted_for_its_component(monkeypatch):
     parts = counter.by_part()
     tracker = cfg.tracker
     final = parts["global_final"]
-    assert final["rounds"] == sum(tracker.backend.final_iters) == final["ba_calls"]
-    assert final["ba_iterations"] == final["rounds"] * tracker.backend.ba.iterations
+    # Each final pass: its first final_update_rounds rounds update, every round runs a BA.
+    updating = sum(min(n, tracker.backend.final_update_rounds) for n in tracker.backend.final_iters)
+    assert final["rounds"] == updating < sum(tracker.backend.final_iters) == final["ba_calls"]
+    assert final["ba_iterations"] == final["ba_calls"] * tracker.backend.ba.iterations
     window, locate = parts["window"], parts["locate"]
     steps = locate["rounds"] / tracker.window.iters_locate
     assert steps == int(steps) and steps > 0

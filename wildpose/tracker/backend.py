@@ -39,10 +39,11 @@ class Backend:
     def finish(self, loop_pairs: set[tuple[int, int]]) -> None:
         """The final global BA: two passes with the loop edges, prior off."""
         first, second = self.cfg.final_iters
-        self.run(first, use_prior=False, loop_pairs=loop_pairs)
-        self.run(second, use_prior=False, loop_pairs=loop_pairs)
+        self.run(first, use_prior=False, loop_pairs=loop_pairs, update_rounds=self.cfg.final_update_rounds)
+        self.run(second, use_prior=False, loop_pairs=loop_pairs, update_rounds=self.cfg.final_update_rounds)
 
-    def run(self, iters: int, use_prior: bool, loop_pairs: set[tuple[int, int]] | None = None):
+    def run(self, iters: int, use_prior: bool, loop_pairs: set[tuple[int, int]] | None = None,
+            update_rounds: int | None = None):
         """BA over all keyframes: proximity edges, the frontend's edges and the ``loop_pairs``
         (input frame indices) whose keyframes are still stored. Loop edges join the final
         global BA only: their flows are weak and their corrections large, which the few
@@ -61,7 +62,7 @@ class Backend:
                 pairs += [(pos[a], pos[b]) for a, b in loop_pairs if a in pos and b in pos]
             pairs += list(fac.existing())
             self.edges = fac.optimise_pairs(pairs, iters, t0=1, ba=self.ba_config(), use_prior=use_prior,
-                                            calibrate=self.calibrates())
+                                            calibrate=self.calibrates(), update_rounds=update_rounds)
         self.stats.global_ba += 1
 
     def calibrates(self) -> bool:

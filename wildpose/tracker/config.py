@@ -105,6 +105,11 @@ class BackendConfig:
     final_iters: tuple[int, int] = (7, 12)
     """Update rounds of the final global BA's two passes (edges rebuilt in between), prior
     off; the loop edges join these passes only."""
+    final_update_rounds: int | None = 4
+    """Rounds of each final pass that update the flows and masks; the pass's later rounds
+    are BAs alone on the last round's targets, weights and masks (None: every round
+    updates). Most of the final BA's flow refreshes come from rounds whose geometry barely
+    moved: dropping them halves its DIS calls."""
     ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=2, lm=1e-5, ep=1e-2))
     """The global BAs' step (no robust kernel); also the filler's."""
 

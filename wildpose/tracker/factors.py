@@ -111,6 +111,14 @@ class Factors:
                 masks = self.masker.mask(fi, fj, mk, upd, proj.coords, proj.valid, geo)
             else:
                 masks = torch.ones_like(upd.weight[..., 0])
+        self.solve(ii, jj, upd, masks, t0, ba, use_prior, motion_only, calibrate)
+        return op, masks, upd
+
+    def solve(self, ii: Tensor, jj: Tensor, upd, masks: Tensor, t0: int, ba: BAConfig,
+              use_prior: bool, motion_only: bool = False, calibrate: bool = False):
+        """The BA of :meth:`iterate` alone, on the targets and weights of ``upd`` (an
+        EdgeUpdate of edges ii, jj) and the ``masks`` [E, h, w]."""
+        store = self.store
         with self.timers("ba"):
             frames, local = torch.unique(torch.cat([ii, jj]), return_inverse=True)
             li, lj = local[: ii.numel()], local[ii.numel():]
@@ -132,7 +140,6 @@ class Factors:
                                              motion_only=motion_only, config=ba)
             store.poses = store.poses.index_copy(0, frames, poses)
             store.disps = store.disps.index_copy(0, frames, disps)
-        return op, masks, upd
 
     def rounds(self, iters: int, t0: int, ba: BAConfig, use_prior: bool = True,
                select: Tensor | None = None, motion_only: bool = False):
@@ -153,14 +160,20 @@ class Factors:
         self.remember(ii, jj, op, mk)
         return masks
 
-    def optimise_pairs(self, pairs, iters, t0, ba, use_prior, calibrate: bool = False):
-        """Rounds over an ad-hoc graph of position pairs; poses before t0 are fixed."""
+    def optimise_pairs(self, pairs, iters, t0, ba, use_prior, calibrate: bool = False,
+                       update_rounds: int | None = None):
+        """Rounds over an ad-hoc graph of position pairs; poses before t0 are fixed. Rounds
+        after the first ``update_rounds`` (None: none) are BAs alone, on the last round's
+        targets, weights and masks."""
         pairs = sorted(set(pairs))
         op, mk = self.edge_states(pairs)
         ii = torch.tensor([p[0] for p in pairs])
         jj = torch.tensor([p[1] for p in pairs])
-        masks = None
-        for _ in range(iters):
-            op, masks, _ = self.iterate(ii, jj, op, mk, t0, ba, use_prior, calibrate=calibrate)
+        masks = upd = None
+        for r in range(iters):
+            if upd is not None and update_rounds is not None and r >= update_rounds:
+                self.solve(ii, jj, upd, masks, t0, ba, use_prior, calibrate=calibrate)
+            else:
+                op, masks, upd = self.iterate(ii, jj, op, mk, t0, ba, use_prior, calibrate=calibrate)
         self.remember(ii, jj, op, mk)
         return ii, jj, masks
