@@ -108,8 +108,8 @@ class BackendConfig:
     final_update_rounds: int | None = 4
     """Rounds of each final pass that update the flows and masks; the pass's later rounds
     are BAs alone on the last round's targets, weights and masks (None: every round
-    updates). Most of the final BA's flow refreshes come from rounds whose geometry barely
-    moved: dropping them halves its DIS calls."""
+    updates): the later rounds converge the BA on flows that stay put, at the cost of a
+    BA each instead of the DIS refreshes and masks of a full round."""
     ba: BAConfig = field(default_factory=lambda: BAConfig(iterations=2, lm=1e-5, ep=1e-2))
     """The global BAs' step (no robust kernel); also the filler's."""
 
