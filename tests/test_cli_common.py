@@ -7,7 +7,7 @@ import pytest
 
 from wildpose.cli.common import positive_int, run_command
 from wildpose.errors import InputError
-from wildpose.io import OutputFolder
+from wildpose.io import FolderUpdate, OutputFolder
 
 
 @pytest.mark.parametrize("signum,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
@@ -45,12 +45,30 @@ def test_errors_exit_with_2_and_one_line(capsys):
 def test_temporaries_of_killed_runs_are_removed_on_the_next_run(tmp_path):
     dead = 2 ** 22 + 12345  # above Linux's default pid_max: no such process
     abandoned = tmp_path / f".out.partial-{dead}-abc123"
+    # The pose stage's own temporary, built inside a killed wp-depth's temporary folder.
+    nested = tmp_path / f"..out.partial-{dead}-abc123.partial-{dead}-ghi789"
     running = tmp_path / f".out.partial-{os.getpid()}-def456"  # a live run's: kept
-    for d in (abandoned, running):
+    for d in (abandoned, nested, running):
         d.mkdir()
     with OutputFolder(tmp_path / "out") as tmp:
         (tmp / "run.json").write_text("{}")
-    assert not abandoned.exists() and running.exists() and (tmp_path / "out" / "run.json").exists()
+    assert not abandoned.exists() and not nested.exists() and running.exists()
+    assert (tmp_path / "out" / "run.json").exists()
+
+
+def test_update_temporaries_of_killed_runs_are_removed_on_the_next_update(tmp_path):
+    dead = 2 ** 22 + 12345  # above Linux's default pid_max: no such process
+    abandoned = tmp_path / f".depth-partial-{dead}-abc123"
+    running = tmp_path / f".depth-partial-{os.getpid()}-def456"  # a live run's: kept
+    for d in (abandoned, running):
+        d.mkdir()
+    (abandoned / "depth.npz").write_bytes(b"half")
+    with FolderUpdate(tmp_path, ("depth.npz",), prefix=".depth-partial-") as tmp:
+        assert tmp.name.startswith(f".depth-partial-{os.getpid()}-")
+        (tmp / "depth.npz").write_bytes(b"whole")
+    assert not abandoned.exists() and running.exists()
+    assert (tmp_path / "depth.npz").read_bytes() == b"whole"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["depth.npz", running.name])
 
 
 def test_argument_types_refuse_non_positive_numbers():

@@ -104,12 +104,20 @@ class OutputFolder:
         return False
 
     def _remove_abandoned(self) -> None:
-        """Delete this path's temporary siblings whose process no longer runs (SIGKILL)."""
-        pattern = re.compile(rf"^\.{re.escape(self.path.name)}\.(partial|old)-(\d+)-\w+$")
-        for entry in self.path.parent.iterdir():
-            m = pattern.match(entry.name)
-            if m and entry.is_dir() and not _process_alive(int(m.group(2))):
-                shutil.rmtree(entry, ignore_errors=True)
+        """Delete this path's temporary siblings whose process no longer runs (SIGKILL), and
+        the temporaries of an output folder built inside one of them (``..{name}.partial-*``:
+        the pose stage's, of a killed wp-depth)."""
+        _remove_dead_temporaries(self.path.parent, rf"\.\.?{re.escape(self.path.name)}\.(?:partial|old)-")
+
+
+def _remove_dead_temporaries(folder: Path, prefix: str) -> None:
+    """Delete the folders in ``folder`` named ``<prefix><pid>-<suffix>`` (``prefix`` a regular
+    expression) whose process no longer runs: what a killed run left behind."""
+    pattern = re.compile(rf"^{prefix}(\d+)-[\w.-]+$")
+    for entry in folder.iterdir():
+        m = pattern.match(entry.name)
+        if m and entry.is_dir() and not _process_alive(int(m.group(1))):
+            shutil.rmtree(entry, ignore_errors=True)
 
 
 def _process_alive(pid: int) -> bool:
@@ -128,8 +136,9 @@ class FolderUpdate:
     ``with FolderUpdate(folder, owned) as tmp:`` yields a fresh temporary folder inside
     ``folder`` to write into. On success every entry of it replaces the same-named entry of
     ``folder``, and the names in ``owned`` that this run did not write are removed, so the
-    folder holds one run's results only. The temporary folder is always deleted; on an
-    exception ``folder`` is left untouched.
+    folder holds one run's results only. The temporary folder (``<prefix><pid>-*``) is always
+    deleted; on an exception ``folder`` is left untouched. Temporary folders that a killed
+    run left behind (their process is gone) are removed on the next entry.
     """
 
     def __init__(self, folder: str | Path, owned: Iterable[str] = (), *, prefix: str = ".update-partial-"):
@@ -139,7 +148,8 @@ class FolderUpdate:
         self._tmp: Path | None = None
 
     def __enter__(self) -> Path:
-        self._tmp = Path(tempfile.mkdtemp(prefix=self.prefix, dir=self.folder))
+        _remove_dead_temporaries(self.folder, re.escape(self.prefix))
+        self._tmp = Path(tempfile.mkdtemp(prefix=f"{self.prefix}{os.getpid()}-", dir=self.folder))
         return self._tmp
 
     def __exit__(self, exc_type, exc, tb) -> bool:
